@@ -1,0 +1,42 @@
+# NeuroLoc ROS. `make demo` and `make test` install what they need into .venv first.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup test lint demo bench lock clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.lock setup.py setup.cfg package.xml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --require-hashes --no-deps -r requirements.lock
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+test: setup
+	$(PY) -m ruff check .
+	$(PY) -m pytest -q test
+
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+demo: setup
+	$(VENV)/bin/neuroloc demo
+
+bench: setup
+	$(VENV)/bin/neuroloc bench model
+	$(VENV)/bin/neuroloc bench synth
+	$(VENV)/bin/neuroloc bench train
+	$(VENV)/bin/neuroloc bench node
+	$(VENV)/bin/neuroloc bench bag
+
+# Re-resolve requirements.in and pin every wheel with its sha256.
+lock: setup
+	rm -rf build/wheels
+	$(PY) -m pip download --quiet -r requirements.in -d build/wheels
+	$(PY) tools/lock.py build/wheels requirements.lock
+
+clean:
+	rm -rf $(VENV) build out *.egg-info

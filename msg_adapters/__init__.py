@@ -1,0 +1,1 @@
+"""Numpy-level conversions between ROS message fields and arrays (no torch, no rclpy)."""

@@ -1,0 +1,3 @@
+"""NeuroLoc learned visual localization for ROS 2."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,41 @@
+"""The `neuroloc` command line: one entry point, one module per subcommand."""
+
+import argparse
+import importlib
+import sys
+
+from neuroloc_ros import __version__
+from neuroloc_ros.errors import NeuroLocError
+
+# Each module defines `register(subparsers)`, adding its parsers with `set_defaults(func=...)`;
+# `func(args)` returns the process exit code.
+COMMAND_MODULES = (
+    "neuroloc_ros.export",
+    "neuroloc_ros.bench",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the parser with every subcommand registered."""
+    parser = argparse.ArgumentParser(prog="neuroloc", description="NeuroLoc visual localization tools.")
+    parser.add_argument("--version", action="version", version=f"neuroloc_ros {__version__}")
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; user errors end in one line on stderr and exit code 2."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except NeuroLocError as exc:
+        print(f"neuroloc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
