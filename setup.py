@@ -21,6 +21,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", _files("config", "*.yaml")),
         (f"share/{PACKAGE}/models", _files("models", "*.pt")),
+        (f"share/{PACKAGE}/bags/demo", _files("bags/demo")),
     ],
     package_data={PACKAGE: ["py.typed"], "msg_adapters": ["py.typed"]},
     install_requires=["setuptools", "numpy", "pyyaml"],

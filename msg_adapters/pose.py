@@ -103,9 +103,7 @@ def rotate(q: ArrayLike, v: ArrayLike) -> Array:
     return np.einsum("...ij,...j->...i", quat_to_matrix(q), np.asarray(v, dtype=np.float64))
 
 
-def compose(
-    p_a: ArrayLike, q_a: ArrayLike, p_b: ArrayLike, q_b: ArrayLike
-) -> tuple[Array, Array]:
+def compose(p_a: ArrayLike, q_a: ArrayLike, p_b: ArrayLike, q_b: ArrayLike) -> tuple[Array, Array]:
     """The pose T_a * T_b: frame b expressed through frame a (e.g. world<-camera * camera<-base)."""
     position = np.asarray(p_a, dtype=np.float64) + rotate(q_a, p_b)
     return position, canonical(quat_multiply(q_a, q_b))

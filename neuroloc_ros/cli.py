@@ -11,7 +11,15 @@ from neuroloc_ros.errors import NeuroLocError
 # `func(args)` returns the process exit code.
 COMMAND_MODULES = (
     "neuroloc_ros.export",
+    "neuroloc_ros.data.info",
+    "neuroloc_ros.synth.cli",
+    "neuroloc_ros.training.cli",
+    "neuroloc_ros.evaluation.cli",
+    "neuroloc_ros.saliency",
     "neuroloc_ros.bench",
+    "neuroloc_ros.bag_eval",
+    "neuroloc_ros.replay",
+    "neuroloc_ros.demo",
 )
 
 

@@ -15,12 +15,8 @@ DOMAIN_LOCKS = Path("/tmp/neuroloc_ros_domains")
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 
-@pytest.fixture
-def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
-    """A ROS_DOMAIN_ID no other test on this machine holds, exported to child processes.
-
-    Domains are claimed with a file lock, so concurrent pytest sessions never share one.
-    """
+def _claim_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
+    """Claim a free domain with a file lock, export it, release it when the generator ends."""
     DOMAIN_LOCKS.mkdir(exist_ok=True)
     for domain in range(1, 101):
         handle = (DOMAIN_LOCKS / f"{domain}.lock").open("w")
@@ -38,3 +34,38 @@ def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
             handle.close()
         return
     pytest.fail("no free ROS domain id in 1..100")
+
+
+@pytest.fixture
+def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
+    """A ROS_DOMAIN_ID no other test on this machine holds, exported to child processes.
+
+    Domains are claimed with a file lock, so concurrent pytest sessions never share one.
+    """
+    yield from _claim_domain(monkeypatch)
+
+
+@pytest.fixture(scope="module")
+def ros_domain_module() -> Iterator[int]:
+    """Like `ros_domain`, held for a whole test module (one node process serving many tests)."""
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        yield from _claim_domain(monkeypatch)
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained exported model (neuroloc, resnet18, D = 64, 64 x 64 input), made once per session."""
+    from neuroloc_ros.export import export_untrained
+
+    out = tmp_path_factory.mktemp("tiny_model") / "tiny.pt"
+    return export_untrained(out, variant="neuroloc", backbone="resnet18", feat_dim=64, input_size=64)
+
+
+@pytest.fixture(scope="session")
+def synth_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small synthetic 7-Scenes layout (seed 3, 12 frames per sequence, 80 x 60), made once per session."""
+    from neuroloc_ros.synth.generate import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("synth_scene") / "scene"
+    generate(SynthConfig(seed=3, frames=12, width=80, height=60), out, progress=False)
+    return out

@@ -3,7 +3,7 @@
 import argparse
 import importlib
 
-BENCH_MODULES = ()
+BENCH_MODULES = ("model", "synth", "bag", "node", "train")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

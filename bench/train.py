@@ -1,0 +1,7 @@
+"""Thin script: `neuroloc bench train`."""
+
+import sys
+
+from neuroloc_ros.cli import main
+
+sys.exit(main(["bench", "train", *sys.argv[1:]]))

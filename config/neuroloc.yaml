@@ -1,0 +1,24 @@
+# Example parameters for neuroloc_node:
+#   neuroloc_node --ros-args --params-file config/neuroloc.yaml -r image:=/camera/image_raw
+# Every value can also be changed live (ros2 param set /neuroloc NAME VALUE); bad values are
+# rejected with a reason and the old value stays.
+neuroloc:
+  ros__parameters:
+    # Exported model (neuroloc export ...). Default: the bundled <share>/neuroloc_ros/models/demo.pt.
+    # A new path is loaded and run once before it replaces the serving model.
+    # model_path: /path/to/model.pt
+    device: cpu                 # cpu | cuda | auto
+    num_threads: 0              # CPU inference threads, 0 = torch default
+    global_frame_id: map        # frame_id of every output
+    base_frame_id: base_link    # the frame whose pose ~/pose reports
+    # Pose of base_frame_id in the camera frame: x y z qx qy qz qw (identity: report the camera pose).
+    camera_to_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    input_transport: raw        # raw: subscribe `image`; compressed: `image/compressed` (JPEG/PNG)
+    image_qos: sensor_data      # sensor_data | reliable | system_default (all depth 1)
+    # Variances x y z roll pitch yaw for ~/pose_with_covariance. Leave unset to use the model's
+    # validation RMS errors squared (or 1 m^2 / 0.09 rad^2 when the model has none).
+    # pose_covariance_diagonal: [0.25, 0.25, 0.25, 0.01, 0.01, 0.04]
+    max_rate_hz: 0.0            # highest inference rate, 0 = as fast as it can
+    online_memory: false        # let the Hebbian memory keep learning from served frames
+    publish_grid: true          # publish ~/grid_cell (Marker) and ~/grid_index (Int32)
+    autostart: true             # false: wait for a lifecycle manager to configure and activate

@@ -1,0 +1,160 @@
+"""The one dataset interface every format loader implements: frames with poses, images on demand."""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from msg_adapters.pose import canonical, matrix_to_quat
+from neuroloc_ros.errors import NeuroLocError
+
+NOMINAL_FRAME_NS = 33_333_333
+"""Frame spacing (30 Hz) used as the timestamp of formats that record no time."""
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One image and its camera-to-world pose.
+
+    Camera axes are the OpenCV/ROS optical frame (x right, y down, z forward); position in
+    metres, orientation a unit quaternion w first with w >= 0. `image` is the image file, or
+    the bag holding it with `bag_time_ns` (and `bag_index` among messages at that bag time).
+    """
+
+    position: NDArray[np.float64]
+    orientation_wxyz: NDArray[np.float64]
+    sequence: str
+    timestamp_ns: int
+    image: Path
+    intrinsics: NDArray[np.float64] | None = None
+    bag_time_ns: int | None = None
+    bag_index: int = 0
+
+
+def make_frame(
+    position: NDArray[np.float64],
+    orientation_wxyz: NDArray[np.float64],
+    sequence: str,
+    timestamp_ns: int,
+    image: Path,
+    **extra: object,
+) -> Frame:
+    """A Frame with its position as float64 (3,) and its quaternion normalised onto w >= 0."""
+    return Frame(
+        position=np.asarray(position, dtype=np.float64).reshape(3),
+        orientation_wxyz=canonical(np.asarray(orientation_wxyz, dtype=np.float64).reshape(4)),
+        sequence=sequence,
+        timestamp_ns=int(timestamp_ns),
+        image=image,
+        **extra,
+    )
+
+
+def read_image_file(path: Path) -> NDArray[np.uint8]:
+    """An image file as HxWx3 RGB uint8."""
+    if not path.is_file():
+        raise NeuroLocError(f"{path}: image not found")
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise NeuroLocError(f"{path}: not a readable image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+@dataclass
+class PoseDataset:
+    """Frames of one split of one dataset; `load_image` is the only method that reads an image."""
+
+    name: str
+    root: Path
+    split: str
+    frames: list[Frame]
+    info: dict[str, object] = field(default_factory=dict)
+    """Format-specific facts for `describe()` (e.g. frames skipped for want of ground truth)."""
+
+    def __post_init__(self) -> None:
+        if not self.frames:
+            raise NeuroLocError(
+                f"{self.root}: no frames in the {self.split} split of this {self.name} dataset"
+            )
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def load_image(self, i: int) -> NDArray[np.uint8]:
+        """The RGB uint8 HxWx3 image of frame i."""
+        return read_image_file(self.frames[i].image)
+
+    def positions(self) -> NDArray[np.float64]:
+        """Camera positions (N, 3) in metres."""
+        return np.stack([f.position for f in self.frames])
+
+    def orientations(self) -> NDArray[np.float64]:
+        """Camera-to-world quaternions (N, 4), w first, w >= 0."""
+        return np.stack([f.orientation_wxyz for f in self.frames])
+
+    def sequences(self) -> dict[str, int]:
+        """Frame count per sequence, in order of first appearance."""
+        counts: dict[str, int] = {}
+        for frame in self.frames:
+            counts[frame.sequence] = counts.get(frame.sequence, 0) + 1
+        return counts
+
+    def describe(self) -> dict[str, object]:
+        """Frames, sequences, position bounds and pose mean / standard deviation (reads no image)."""
+        positions, orientations = self.positions(), self.orientations()
+        return {
+            "format": self.name,
+            "root": str(self.root),
+            "split": self.split,
+            "frames": len(self),
+            "sequences": self.sequences(),
+            "bounds_min": positions.min(axis=0).tolist(),
+            "bounds_max": positions.max(axis=0).tolist(),
+            "position_mean": positions.mean(axis=0).tolist(),
+            "position_std": positions.std(axis=0).tolist(),
+            "orientation_mean_wxyz": orientations.mean(axis=0).tolist(),
+            "orientation_std_wxyz": orientations.std(axis=0).tolist(),
+            **self.info,
+        }
+
+
+def read_lines(path: Path) -> list[tuple[int, str]]:
+    """(line number, stripped text) of a text file's lines, without blank lines and `#` comments."""
+    if not path.is_file():
+        raise NeuroLocError(f"{path}: file not found")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise NeuroLocError(f"{path}: cannot read ({exc})") from exc
+    lines = ((n, line.split("#", 1)[0].strip()) for n, line in enumerate(text.splitlines(), start=1))
+    return [(n, line) for n, line in lines if line]
+
+
+def parse_floats(fields: list[str], count: int, path: Path, line: int) -> NDArray[np.float64]:
+    """`count` finite numbers from text fields, or an error naming the file and line."""
+    try:
+        values = np.array([float(v) for v in fields], dtype=np.float64)
+    except ValueError:
+        values = np.zeros(0)
+    if values.shape != (count,) or not np.all(np.isfinite(values)):
+        raise NeuroLocError(f"{path}:{line}: expected {count} finite numbers, got {' '.join(fields)!r}")
+    return values
+
+
+def rotation_to_quat(rotation: NDArray[np.float64], where: str) -> NDArray[np.float64]:
+    """The quaternion (w first) of a 3x3 rotation, or an error naming `where` if it is none."""
+    if abs(np.linalg.det(rotation) - 1.0) > 1e-2 or not np.allclose(
+        rotation @ rotation.T, np.eye(3), atol=1e-2
+    ):
+        raise NeuroLocError(f"{where}: the 3x3 block is not a rotation matrix")
+    return matrix_to_quat(rotation)
+
+
+def unit_quat(q: NDArray[np.float64], where: str) -> NDArray[np.float64]:
+    """`q` normalised onto w >= 0, or an error naming `where` if it is zero."""
+    try:
+        return canonical(q)
+    except ValueError:
+        raise NeuroLocError(f"{where}: zero quaternion") from None

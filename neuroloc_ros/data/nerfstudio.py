@@ -1,0 +1,102 @@
+"""`nerfstudio` format: a `transforms.json` capture (nerfstudio / instant-ngp, COLMAP poses).
+
+Each frame's `transform_matrix` is camera-to-world with OpenGL camera axes (x right, y up,
+z backward); multiplying its rotation by diag(1, -1, -1) gives the OpenCV/ROS optical frame
+(x right, y down, z forward). `file_path` is relative to the JSON file. Intrinsics `fl_x`,
+`fl_y`, `cx`, `cy` (or instant-ngp's `camera_angle_x`) are read per frame, falling back to the
+file's global values. Captures have no split: frames sorted by `file_path`, every `holdout`-th
+(0, N, 2N, ...) is the test split. Timestamps are the sorted index at a nominal 30 Hz.
+"""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from neuroloc_ros.data.base import NOMINAL_FRAME_NS, Frame, PoseDataset, make_frame, rotation_to_quat
+from neuroloc_ros.errors import NeuroLocError
+
+OPENGL_TO_OPTICAL = np.diag([1.0, -1.0, -1.0])
+"""Right-multiplying a camera-to-world rotation with OpenGL camera axes gives optical axes."""
+DEFAULT_HOLDOUT = 8
+
+
+def opengl_to_optical(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A 4x4 camera-to-world transform with OpenGL camera axes, re-expressed with optical axes."""
+    out = np.array(matrix, dtype=np.float64)
+    out[:3, :3] = out[:3, :3] @ OPENGL_TO_OPTICAL
+    return out
+
+
+def _intrinsics(entry: dict, defaults: dict) -> NDArray[np.float64] | None:
+    def get(key: str) -> object:
+        return entry.get(key, defaults.get(key))
+
+    width, height = get("w"), get("h")
+    fx, fy = get("fl_x"), get("fl_y")
+    if fx is None and get("camera_angle_x") is not None and width is not None:
+        fx = 0.5 * float(width) / math.tan(0.5 * float(get("camera_angle_x")))
+    if fx is None:
+        return None
+    fy = fx if fy is None else fy
+    cx = get("cx") if get("cx") is not None else (float(width) / 2 if width is not None else None)
+    cy = get("cy") if get("cy") is not None else (float(height) / 2 if height is not None else None)
+    if cx is None or cy is None:
+        return None
+    return np.array([[float(fx), 0.0, float(cx)], [0.0, float(fy), float(cy)], [0.0, 0.0, 1.0]])
+
+
+def _image_path(base: Path, file_path: str) -> Path:
+    path = base / file_path
+    if path.suffix == "" and not path.exists():
+        for suffix in (".png", ".jpg"):
+            if path.with_suffix(suffix).exists():
+                return path.with_suffix(suffix)
+    return path
+
+
+def load(root: Path, split: str, *, holdout: int = DEFAULT_HOLDOUT) -> PoseDataset:
+    """Frames of `root/transforms.json` (or `root` itself when it is the JSON file)."""
+    json_file = root if root.suffix == ".json" else root / "transforms.json"
+    if holdout < 2:
+        raise NeuroLocError(f"{json_file}: --holdout must be at least 2, got {holdout}")
+    if not json_file.is_file():
+        raise NeuroLocError(f"{json_file}: file not found")
+    try:
+        content = json.loads(json_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise NeuroLocError(f"{json_file}: not valid JSON ({exc})") from exc
+    entries = content.get("frames") if isinstance(content, dict) else None
+    if not isinstance(entries, list):
+        raise NeuroLocError(f"{json_file}: no 'frames' list")
+    parsed = []
+    for number, entry in enumerate(entries):
+        try:
+            matrix = np.array(entry["transform_matrix"], dtype=np.float64)
+            file_path = str(entry["file_path"])
+        except (KeyError, TypeError, ValueError) as exc:
+            problem = "lacks file_path or a numeric transform_matrix"
+            raise NeuroLocError(f"{json_file}: frame {number} {problem}") from exc
+        if matrix.shape not in ((4, 4), (3, 4)) or not np.all(np.isfinite(matrix)):
+            raise NeuroLocError(f"{json_file}: frame {number} ({file_path}) has no finite 4x4 transform")
+        parsed.append((file_path, matrix, _intrinsics(entry, content)))
+    parsed.sort(key=lambda item: item[0])
+    sequence = json_file.parent.name
+    frames: list[Frame] = []
+    for index, (file_path, matrix, intrinsics) in enumerate(parsed):
+        if (index % holdout == 0) != (split == "test"):
+            continue
+        optical = opengl_to_optical(matrix)
+        frames.append(
+            make_frame(
+                optical[:3, 3],
+                rotation_to_quat(optical[:3, :3], f"{json_file}: frame {file_path}"),
+                sequence,
+                index * NOMINAL_FRAME_NS,
+                _image_path(json_file.parent, file_path),
+                intrinsics=intrinsics,
+            )
+        )
+    return PoseDataset(name="nerfstudio", root=root, split=split, frames=frames)

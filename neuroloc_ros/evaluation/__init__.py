@@ -1,0 +1,1 @@
+"""Evaluation: metrics, the report every evaluator writes, reference baselines, `neuroloc eval`."""

@@ -1,0 +1,115 @@
+"""Evaluate an exported model (the file users deploy) on one split of a dataset.
+
+Every frame goes through `inference.Localizer.predict` exactly as the node runs it; frames of the
+same image size are batched. The true grid cell comes from the grid stored in the model; the
+model's predicted cell is its grid head's, a baseline's the cell of its predicted position.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from neuroloc_ros.data import PoseDataset
+from neuroloc_ros.evaluation.baselines import Retrieval, mean_pose, thumbnail, thumbnails
+from neuroloc_ros.evaluation.metrics import FrameResults
+from neuroloc_ros.inference import Localizer
+from neuroloc_ros.model.grid import GridSpec
+
+MEAN_POSE = "mean pose"
+RETRIEVAL = "retrieval"
+
+
+@dataclass
+class Evaluation:
+    """The model's frames, the baselines' on the same frames, and what was evaluated."""
+
+    model: FrameResults
+    baselines: dict[str, FrameResults]
+    meta: dict[str, Any]
+
+
+def _results(
+    test_set: PoseDataset,
+    grid: GridSpec,
+    position: np.ndarray,
+    orientation: np.ndarray,
+    pred_grid: np.ndarray,
+) -> FrameResults:
+    true_position = test_set.positions()
+    return FrameResults(
+        timestamps_ns=np.array([f.timestamp_ns for f in test_set.frames], dtype=np.int64),
+        sequence=np.array([f.sequence for f in test_set.frames]),
+        true_position=true_position,
+        true_orientation=test_set.orientations(),
+        pred_position=position,
+        pred_orientation=orientation,
+        true_grid_index=grid.index(true_position),
+        pred_grid_index=pred_grid,
+    )
+
+
+def evaluate(
+    model: Path,
+    test_set: PoseDataset,
+    *,
+    train_set: PoseDataset | None = None,
+    batch_size: int = 16,
+    device: str = "cpu",
+    progress: bool = True,
+) -> Evaluation:
+    """Predict every frame of `test_set`; with `train_set`, also run both baselines."""
+    localizer = Localizer(model, device=device)
+    grid = GridSpec.from_dict(localizer.metadata["grid"])
+    n = len(test_set)
+    position, orientation = np.zeros((n, 3)), np.zeros((n, 4))
+    pred_grid = np.zeros(n, dtype=np.int64)
+    queries: list[np.ndarray] = []
+    bar = tqdm(total=n, desc="evaluating", unit="img", file=sys.stderr, disable=not progress, leave=False)
+    start = 0
+    while start < n:
+        images = [test_set.load_image(start)]
+        while start + len(images) < n and len(images) < batch_size:
+            image = test_set.load_image(start + len(images))
+            if image.shape != images[0].shape:
+                break
+            images.append(image)
+        pred = localizer.predict(np.stack(images))
+        stop = start + len(images)
+        position[start:stop] = pred.position
+        orientation[start:stop] = pred.orientation_wxyz
+        pred_grid[start:stop] = pred.grid_index
+        if train_set is not None:
+            queries += [thumbnail(image) for image in images]
+        bar.update(len(images))
+        start = stop
+    bar.close()
+    meta = {
+        "model": str(model),
+        "model_sha256": localizer.sha256,
+        "variant": localizer.metadata.get("variant"),
+        "backbone": localizer.metadata.get("backbone"),
+        "input_size": localizer.input_size,
+        "dataset": {
+            "format": test_set.name,
+            "root": str(test_set.root),
+            "split": test_set.split,
+            "frames": n,
+        },
+    }
+    baselines: dict[str, FrameResults] = {}
+    if train_set is not None:
+        train_p, train_q = train_set.positions(), train_set.orientations()
+        p, q = mean_pose(train_p, train_q)
+        mean_p, mean_q = np.repeat(p[None], n, axis=0), np.repeat(q[None], n, axis=0)
+        baselines[MEAN_POSE] = _results(test_set, grid, mean_p, mean_q, grid.index(mean_p))
+        retrieval = Retrieval(thumbnails(train_set, progress), train_p, train_q)
+        near_p, near_q = retrieval.query(np.stack(queries))
+        baselines[RETRIEVAL] = _results(test_set, grid, near_p, near_q, grid.index(near_p))
+        meta["train_frames"] = len(train_set)
+    return Evaluation(_results(test_set, grid, position, orientation, pred_grid), baselines, meta)

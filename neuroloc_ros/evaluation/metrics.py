@@ -1,0 +1,156 @@
+"""Localization metrics over per-frame results: errors, thresholds and grid accuracy.
+
+`FrameResults` is the plain data every evaluator produces (`neuroloc eval`, `bag-eval`, `replay`):
+per-frame arrays of true and predicted poses (positions in metres, orientations as camera-to-world
+quaternions w x y z) plus optional grid indices and extra columns. `summarize` turns it into the
+numbers the paper reports:
+
+- translation error |p - p_hat| (m) and rotation error 2 acos(|q . q_hat|) (deg) per frame;
+- their median and mean, the share of frames within 5 cm/5 deg, 25 cm/2 deg, 50 cm/5 deg and
+  5 m/10 deg (both conditions), the grid accuracy (share of frames whose predicted cell is the
+  true one; None without grid indices);
+- per-axis RMS of the position error (m) and of the rotation error vector (rad), the rotation
+  vector of q_true^-1 q_pred (angle times axis, in the true camera frame).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike
+
+from msg_adapters.pose import canonical, quat_conjugate, quat_multiply, rotation_error_deg
+from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.model.geometry import qlog
+
+# (metres, degrees): a frame counts when both errors are within the pair.
+THRESHOLDS = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+
+
+def threshold_name(metres: float, degrees: float) -> str:
+    """Key of a threshold pair in summaries: '5cm_5deg', '5m_10deg'."""
+    distance = f"{round(metres * 100)}cm" if metres < 1.0 else f"{metres:g}m"
+    return f"{distance}_{degrees:g}deg"
+
+
+@dataclass
+class FrameResults:
+    """Per-frame arrays of one method on one scene (N frames, in evaluation order).
+
+    true_grid_index / pred_grid_index are flat cell indices (N,) or None where the method has no
+    grid; `extra` holds further (N,) columns (e.g. latency_ms) that go into per_frame.csv.
+    """
+
+    timestamps_ns: np.ndarray
+    sequence: np.ndarray
+    true_position: np.ndarray
+    true_orientation: np.ndarray
+    pred_position: np.ndarray
+    pred_orientation: np.ndarray
+    true_grid_index: np.ndarray | None = None
+    pred_grid_index: np.ndarray | None = None
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.timestamps_ns = np.asarray(self.timestamps_ns, dtype=np.int64).reshape(-1)
+        n = len(self.timestamps_ns)
+        self.sequence = np.asarray(self.sequence, dtype=str).reshape(-1)
+        self.true_position = _rows(self.true_position, 3, "true_position", n)
+        self.pred_position = _rows(self.pred_position, 3, "pred_position", n)
+        self.true_orientation = canonical(_rows(self.true_orientation, 4, "true_orientation", n))
+        self.pred_orientation = canonical(_rows(self.pred_orientation, 4, "pred_orientation", n))
+        if len(self.sequence) != n:
+            raise NeuroLocError(f"frame results: {len(self.sequence)} sequence names for {n} frames")
+        if (self.true_grid_index is None) != (self.pred_grid_index is None):
+            raise NeuroLocError("frame results: give both true and predicted grid indices or neither")
+        if self.true_grid_index is not None:
+            self.true_grid_index = _column(self.true_grid_index, "true_grid_index", n).astype(np.int64)
+            self.pred_grid_index = _column(self.pred_grid_index, "pred_grid_index", n).astype(np.int64)
+        self.extra = {k: _column(v, k, n) for k, v in self.extra.items()}
+
+    def __len__(self) -> int:
+        return len(self.timestamps_ns)
+
+    def select(self, mask: np.ndarray) -> FrameResults:
+        """The frames where the boolean mask (N,) is true."""
+        grid = self.true_grid_index is not None
+        return FrameResults(
+            self.timestamps_ns[mask],
+            self.sequence[mask],
+            self.true_position[mask],
+            self.true_orientation[mask],
+            self.pred_position[mask],
+            self.pred_orientation[mask],
+            self.true_grid_index[mask] if grid else None,
+            self.pred_grid_index[mask] if grid else None,
+            {k: v[mask] for k, v in self.extra.items()},
+        )
+
+
+def _rows(a: ArrayLike, width: int, name: str, n: int) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape != (n, width):
+        raise NeuroLocError(f"frame results: {name} has shape {a.shape}, expected ({n}, {width})")
+    return a
+
+
+def _column(a: ArrayLike, name: str, n: int) -> np.ndarray:
+    a = np.asarray(a)
+    if a.shape != (n,):
+        raise NeuroLocError(f"frame results: {name} has shape {a.shape}, expected ({n},)")
+    return a
+
+
+def translation_errors(true_position: ArrayLike, pred_position: ArrayLike) -> np.ndarray:
+    """Euclidean distance (N,) in metres."""
+    return np.linalg.norm(np.asarray(pred_position, float) - np.asarray(true_position, float), axis=-1)
+
+
+def rotation_error_vectors(true_orientation: ArrayLike, pred_orientation: ArrayLike) -> np.ndarray:
+    """Rotation vectors (N, 3), radians, of q_true^-1 q_pred (angle * axis)."""
+    delta = quat_multiply(quat_conjugate(canonical(true_orientation)), canonical(pred_orientation))
+    return 2.0 * qlog(torch.from_numpy(canonical(delta))).numpy()
+
+
+def per_frame_errors(frames: FrameResults) -> tuple[np.ndarray, np.ndarray]:
+    """(translation error m, rotation error deg), each (N,)."""
+    return (
+        translation_errors(frames.true_position, frames.pred_position),
+        rotation_error_deg(frames.true_orientation, frames.pred_orientation),
+    )
+
+
+def error_summary(position_err: np.ndarray, rotation_err: np.ndarray) -> dict[str, Any]:
+    """Median, mean and threshold shares of per-frame errors (m, deg)."""
+    if len(position_err) == 0:
+        raise NeuroLocError("metrics: no frames to summarise")
+    return {
+        "frames": len(position_err),
+        "median_position_m": float(np.median(position_err)),
+        "mean_position_m": float(np.mean(position_err)),
+        "median_rotation_deg": float(np.median(rotation_err)),
+        "mean_rotation_deg": float(np.mean(rotation_err)),
+        "within": {
+            threshold_name(m, d): float(np.mean((position_err <= m) & (rotation_err <= d)))
+            for m, d in THRESHOLDS
+        },
+    }
+
+
+def summarize(frames: FrameResults) -> dict[str, Any]:
+    """Every metric of one method on one scene (see the module docstring); JSON-able."""
+    position_err, rotation_err = per_frame_errors(frames)
+    summary = error_summary(position_err, rotation_err)
+    summary["grid_accuracy"] = (
+        None
+        if frames.true_grid_index is None
+        else float(np.mean(frames.true_grid_index == frames.pred_grid_index))
+    )
+    axis_err = frames.pred_position - frames.true_position
+    rot_vec = rotation_error_vectors(frames.true_orientation, frames.pred_orientation)
+    summary["position_rmse_m"] = np.sqrt(np.mean(axis_err**2, axis=0)).tolist()
+    summary["orientation_rmse_rad"] = np.sqrt(np.mean(rot_vec**2, axis=0)).tolist()
+    return summary

@@ -1,0 +1,77 @@
+"""Running an exported NeuroLoc file on RGB arrays: the one entry point for node, bag tools and eval."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.export import read_metadata
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Per-image outputs, always with the batch dimension B."""
+
+    position: np.ndarray  # (B, 3) float64, metres
+    orientation_wxyz: np.ndarray  # (B, 4) float64, unit, w >= 0
+    grid_center: np.ndarray  # (B, 3) float64, metres
+    grid_index: np.ndarray  # (B,) int64
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+class Localizer:
+    """An exported model loaded with torch.jit.load; predicts under torch.inference_mode."""
+
+    def __init__(self, path: Path, device: str = "cpu", num_threads: int | None = None) -> None:
+        self.path = Path(path)
+        self.metadata: dict[str, Any] = read_metadata(self.path)
+        self.sha256 = file_sha256(self.path)
+        self.input_size = int(self.metadata["input_size"])
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        try:
+            self.device = torch.device(device)
+            self.module = torch.jit.load(str(self.path), map_location=self.device)
+        except (RuntimeError, ValueError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise NeuroLocError(f"{self.path}: cannot load the model on {device} ({first})") from None
+        self.module.eval()
+
+    def set_online_memory(self, enabled: bool) -> None:
+        """Keep writing the Hebbian storage at inference (a no-op for variants without one)."""
+        self.module.set_online_memory(enabled)
+
+    def predict(self, rgb: np.ndarray) -> Prediction:
+        """uint8 RGB (H, W, 3) or (B, H, W, 3) of any size -> Prediction with batch dimension."""
+        if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8:
+            kind = rgb.dtype if isinstance(rgb, np.ndarray) else type(rgb).__name__
+            raise NeuroLocError(f"{self.path.name}: input must be a uint8 numpy array, got {kind}")
+        if rgb.ndim not in (3, 4) or rgb.shape[-1] != 3:
+            raise NeuroLocError(
+                f"{self.path.name}: input must be RGB of shape (H, W, 3) or (B, H, W, 3), got {rgb.shape}"
+            )
+        batch = rgb if rgb.ndim == 4 else rgb[None]
+        if min(batch.shape[:3]) == 0:
+            raise NeuroLocError(f"{self.path.name}: input has an empty dimension, shape {rgb.shape}")
+        with torch.inference_mode():
+            out = self.module(torch.from_numpy(np.ascontiguousarray(batch)).to(self.device))
+        return Prediction(
+            position=out["position"].cpu().numpy().astype(np.float64),
+            orientation_wxyz=out["orientation_wxyz"].cpu().numpy().astype(np.float64),
+            grid_center=out["grid_center"].cpu().numpy().astype(np.float64),
+            grid_index=out["grid_index"].cpu().numpy().astype(np.int64),
+        )

@@ -1,0 +1,74 @@
+"""The deployable module: uint8 RGB in, metric pose out (scripted and saved by neuroloc_ros.export).
+
+Input uint8 RGB [H, W, 3] or [B, H, W, 3] of any size; preprocessing inside (short side resized to
+the input size, center crop, normalised with the stored image statistics). Output position
+(metres, float64, denormalised with the pose statistics), orientation_wxyz (float32, unit,
+w >= 0), grid_center (metres, float64: the center of the cell the grid head points into) and
+grid_index (int64); the batch dimension only when the input has one. With `bf16` the network
+runs in bfloat16 on channels-last images while the outputs stay as above.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from neuroloc_ros.model.geometry import qexp
+from neuroloc_ros.model.grid import GridCells, GridSpec
+from neuroloc_ros.model.network import NeuroLocNet
+from neuroloc_ros.model.preprocess import preprocess
+
+
+class ExportedNeuroLoc(nn.Module):
+    """uint8 RGB in, metric pose out: the module that is scripted and saved."""
+
+    def __init__(
+        self,
+        net: NeuroLocNet,
+        *,
+        input_size: int,
+        image_mean: Sequence[float],
+        image_std: Sequence[float],
+        pose_mean: Sequence[float],
+        pose_std: Sequence[float],
+        grid: GridSpec,
+        bf16: bool,
+    ) -> None:
+        super().__init__()
+        self.net = net
+        self.input_size = input_size
+        self.bf16 = bf16
+        self.register_buffer("image_mean", torch.tensor(list(image_mean), dtype=torch.float32))
+        self.register_buffer("image_std", torch.tensor(list(image_std), dtype=torch.float32))
+        self.register_buffer("pose_mean", torch.tensor(list(pose_mean), dtype=torch.float64))
+        self.register_buffer("pose_std", torch.tensor(list(pose_std), dtype=torch.float64))
+        self.grid = GridCells(grid)
+
+    def forward(self, rgb: Tensor) -> dict[str, Tensor]:
+        """uint8 (H, W, 3) or (B, H, W, 3) -> position, orientation_wxyz, grid_center, grid_index."""
+        batched = rgb.dim() == 4
+        if rgb.dim() not in (3, 4) or rgb.shape[-1] != 3 or rgb.dtype != torch.uint8:
+            raise ValueError("expected uint8 RGB of shape [H, W, 3] or [B, H, W, 3]")
+        images = rgb if batched else rgb.unsqueeze(0)
+        x = preprocess(images, self.input_size, self.image_mean, self.image_std)
+        if self.bf16:
+            x = x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+        out = self.net(x)
+        position = out["position"].double() * self.pose_std + self.pose_mean
+        grid_index, grid_center = self.grid(out["grid"].double() * self.pose_std + self.pose_mean)
+        result = {
+            "position": position,
+            "orientation_wxyz": qexp(out["log_quat"].float()),
+            "grid_center": grid_center,
+            "grid_index": grid_index,
+        }
+        if not batched:
+            result = {k: v.squeeze(0) for k, v in result.items()}
+        return result
+
+    @torch.jit.export
+    def set_online_memory(self, enabled: bool) -> None:
+        """Keep writing the Hebbian storage at inference (no effect on variants without one)."""
+        self.net.online_memory = enabled

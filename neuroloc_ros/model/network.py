@@ -1,0 +1,75 @@
+"""NeuroLocNet: encoder -> [Hebbian storage] -> [direction attention] -> dropout -> three heads.
+
+Every variant keeps the three heads (position, log-quaternion, grid center) and is trained with
+the same loss, so training, checkpoints and the exported file format are one for all of them:
+
+- posenet:  encoder + heads
+- base:     encoder + single-head attention without direction encoding (NeuroLoc-Base, AtLoc-like)
+- hebbian:  base + Hebbian storage
+- neuroloc: Hebbian storage + multi-head direction attention (the paper's full model)
+
+Outputs are in normalised units: position and grid are (p - mean) / std with the checkpoint's
+PoseStats, log_quat is qlog of the w-first orientation.
+
+Distributed training: the Hebbian storage M is a buffer that each forward in training mode
+replaces (not modifies) with an updated one. The trainer keeps ranks identical by averaging the
+floating-point buffers (M from `model.memory_buffers()`, and BatchNorm's running statistics) across
+ranks after each optimiser step, fetching them anew each time; all ranks start with M at zero.
+DDP's own buffer broadcast would copy rank 0's memory over the others, so DDP is built with
+broadcast_buffers=False.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from torch import Tensor, nn
+
+from neuroloc_ros.model.attention import DirectionAttention
+from neuroloc_ros.model.config import ModelConfig
+from neuroloc_ros.model.hebbian import HebbianStorage
+from neuroloc_ros.model.resnet import ResNetEncoder, load_resnet_weights
+
+
+class NeuroLocNet(nn.Module):
+    """The network of one ModelConfig; `online_memory` keeps the storage writing at inference."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.feat_dim
+        self.online_memory = False
+        self.encoder = ResNetEncoder(cfg.backbone, d)
+        self.hebbian = HebbianStorage(d, cfg.eta_max) if cfg.variant in ("hebbian", "neuroloc") else None
+        self.attention = None
+        if cfg.variant != "posenet":
+            full = cfg.variant == "neuroloc"
+            heads = cfg.heads if full else 1
+            self.attention = DirectionAttention(d, heads, cfg.direction_bins, direction=full)
+        self.dropout = nn.Dropout(cfg.dropout)
+        self.position = nn.Linear(d, 3)
+        self.log_quat = nn.Linear(d, 3)
+        self.grid = nn.Linear(d, 3)
+
+    def forward(self, images: Tensor) -> dict[str, Tensor]:
+        """Normalised images (B, 3, S, S) -> {"position", "log_quat", "grid"}, each (B, 3)."""
+        x = self.encoder(images)
+        if self.hebbian is not None:
+            x = self.hebbian(x, self.training or self.online_memory)
+        if self.attention is not None:
+            x = self.attention(x)
+        x = self.dropout(x)
+        return {"position": self.position(x), "log_quat": self.log_quat(x), "grid": self.grid(x)}
+
+    def memory_buffers(self) -> list[Tensor]:
+        """The Hebbian storage tensors (empty for variants without one), to average across ranks."""
+        return [] if self.hebbian is None else [self.hebbian.memory]
+
+
+def build_model(cfg: ModelConfig) -> NeuroLocNet:
+    """A freshly initialised network (storage M at zero)."""
+    return NeuroLocNet(cfg)
+
+
+def load_backbone_weights(model: NeuroLocNet, file: Path) -> int:
+    """Load a torchvision ResNet state dict into the encoder (fc skipped); returns tensors loaded."""
+    return load_resnet_weights(model.encoder, Path(file))

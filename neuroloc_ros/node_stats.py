@@ -1,0 +1,78 @@
+"""Thread-safe counters of the node (frames in, served, dropped, rejected, latency) for /diagnostics."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class StatsSnapshot:
+    """Totals since start-up and rates/latency over the window since the previous snapshot."""
+
+    received: int
+    served: int
+    dropped: int
+    rejected: int
+    failed: int
+    input_rate_hz: float
+    output_rate_hz: float
+    latency_mean_ms: float
+    latency_max_ms: float
+    last_error: str
+
+
+class NodeStats:
+    """Counters written by the subscription callback and the worker, read by the diagnostics timer."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._totals = {"received": 0, "served": 0, "dropped": 0, "rejected": 0, "failed": 0}
+        self._window_start = time.monotonic()
+        self._window_received = 0
+        self._window_latencies: list[float] = []
+        self.last_error = ""
+
+    def received(self, replaced_unprocessed: bool) -> None:
+        """A frame arrived; the one it replaced, if never processed, is dropped."""
+        with self._lock:
+            self._totals["received"] += 1
+            self._window_received += 1
+            if replaced_unprocessed:
+                self._totals["dropped"] += 1
+
+    def served(self, latency_s: float) -> None:
+        """A frame's pose was published `latency_s` after the worker took it."""
+        with self._lock:
+            self._totals["served"] += 1
+            self._window_latencies.append(latency_s)
+
+    def rejected(self, reason: str) -> None:
+        """A message that is not a usable image."""
+        with self._lock:
+            self._totals["rejected"] += 1
+            self.last_error = f"rejected image: {reason}"
+
+    def failed(self, reason: str) -> None:
+        """A valid image on which inference failed."""
+        with self._lock:
+            self._totals["failed"] += 1
+            self.last_error = f"inference failed: {reason}"
+
+    def snapshot(self) -> StatsSnapshot:
+        """Totals, and rates and latency since the previous snapshot (which starts a new window)."""
+        now = time.monotonic()
+        with self._lock:
+            span = max(now - self._window_start, 1e-6)
+            latencies = self._window_latencies
+            snap = StatsSnapshot(
+                **self._totals,
+                input_rate_hz=self._window_received / span,
+                output_rate_hz=len(latencies) / span,
+                latency_mean_ms=1000.0 * sum(latencies) / len(latencies) if latencies else 0.0,
+                latency_max_ms=1000.0 * max(latencies, default=0.0),
+                last_error=self.last_error,
+            )
+            self._window_start, self._window_received, self._window_latencies = now, 0, []
+        return snap

@@ -1,0 +1,468 @@
+"""`neuroloc replay BAG --model M`: play a bag's images live through neuroloc_node and score it.
+
+The node runs in its own process (or, with --no-start, is one already running). The bag's image
+messages go into DDS as the recorded CDR bytes, at the recorded pace times --rate, or with
+--lossless one at a time, each after the previous image's pose came back. Poses on
+/neuroloc/pose (and grid cells on /neuroloc/grid_cell) are matched to the images on header
+stamps; the report is bag-eval's (`bag_eval.write_outputs`) plus per-frame latency_ms and, in
+report.json's meta and live.json, latency p50/p90/max, drop rate and input/output rates.
+
+ROS isolation: a node started here runs on ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE from
+the environment when they are set, else on a domain of its own (10 + pid % 90) with LOCALHOST
+discovery. --no-start keeps the environment as it is, so that the running node is reachable.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from neuroloc_ros import rosbag_io
+from neuroloc_ros.bag_eval import Predictions, add_bag_arguments, resolve_ground_truth, write_outputs
+from neuroloc_ros.errors import NeuroLocError
+
+POSE_TOPIC = "/neuroloc/pose"
+GRID_TOPIC = "/neuroloc/grid_cell"
+NODE_EXECUTABLE = "neuroloc_node"
+START_TIMEOUT_S = 120.0
+LOSSLESS_TIMEOUT_S = 30.0
+DRAIN_S = 2.0
+STOP_TIMEOUT_S = 20.0
+
+
+@dataclass
+class Sent:
+    """One image published: its bag time, header stamp and monotonic send time."""
+
+    bag_time_ns: int
+    stamp_ns: int
+    sent_s: float
+
+
+@dataclass
+class Received:
+    """Poses and grid cells from the node, keyed by header stamp, with arrival times."""
+
+    poses: dict[int, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict)
+    grid_index: dict[int, int] = field(default_factory=dict)
+    cond: threading.Condition = field(default_factory=threading.Condition)
+
+
+def isolated_environment(start_node: bool) -> dict[str, str]:
+    """The environment for this process's ROS and the node: own domain, loopback, unless set."""
+    env = dict(os.environ)
+    if start_node:
+        env.setdefault("ROS_DOMAIN_ID", str(10 + os.getpid() % 90))
+        env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return env
+
+
+def node_command(model: Path, image_topic: str, compressed: bool, lossless: bool) -> list[str]:
+    """neuroloc_node's command line: the model, transport and QoS the bag needs, frozen memory."""
+    executable = Path(sys.executable).with_name(NODE_EXECUTABLE)
+    input_name = "image/compressed" if compressed else "image"
+    return [
+        str(executable),
+        "--ros-args",
+        "-p", f"model_path:={Path(model).resolve()}",
+        "-p", f"input_transport:={'compressed' if compressed else 'raw'}",
+        "-p", f"image_qos:={'reliable' if lossless else 'sensor_data'}",
+        "-p", "online_memory:=false",
+        "-r", f"{input_name}:={image_topic}",
+    ]  # fmt: skip
+
+
+class LiveClient:
+    """The replaying side in ROS: the image publisher and the pose / grid-cell subscriptions."""
+
+    def __init__(self, domain_id: int, image_topic: str, compressed: bool) -> None:
+        import rclpy
+        from geometry_msgs.msg import PoseStamped
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CompressedImage, Image
+        from visualization_msgs.msg import Marker
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node("neuroloc_replay", context=self.context)
+        self.received = Received()
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.publisher = self.node.create_publisher(
+            CompressedImage if compressed else Image, image_topic, QoSProfile(depth=10)
+        )
+        self.poses = self.node.create_subscription(PoseStamped, POSE_TOPIC, self._on_pose, reliable)
+        self.cells = self.node.create_subscription(Marker, GRID_TOPIC, self._on_cell, reliable)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, name="replay-ros", daemon=True)
+        self.thread.start()
+
+    @staticmethod
+    def _stamp(msg: Any) -> int:
+        return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+    def _on_pose(self, msg: Any) -> None:
+        now = time.monotonic()
+        p, q = msg.pose.position, msg.pose.orientation
+        pose = (np.array([p.x, p.y, p.z]), np.array([q.w, q.x, q.y, q.z]), now)
+        with self.received.cond:
+            self.received.poses[self._stamp(msg)] = pose
+            self.received.cond.notify_all()
+
+    def _on_cell(self, msg: Any) -> None:
+        with self.received.cond:
+            self.received.grid_index[self._stamp(msg)] = int(msg.id)
+
+    def connected(self) -> bool:
+        """The node is active (its image subscription exists) and its poses reach us."""
+        return self.publisher.get_subscription_count() > 0 and self.poses.get_publisher_count() > 0
+
+    def wait_for_pose(self, stamp_ns: int, timeout: float) -> bool:
+        """Block until the pose of `stamp_ns` arrived (True) or `timeout` s passed."""
+        with self.received.cond:
+            return self.received.cond.wait_for(lambda: stamp_ns in self.received.poses, timeout)
+
+    def close(self) -> None:
+        """Stop spinning and shut this process's ROS context down."""
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+class NodeProcess:
+    """neuroloc_node in a child process, its output in a log file."""
+
+    def __init__(self, command: list[str], env: dict[str, str], log: Path) -> None:
+        self.log_path = log
+        self._log = log.open("w")
+        try:
+            self.proc = subprocess.Popen(command, env=env, stdout=self._log, stderr=subprocess.STDOUT)
+        except OSError as exc:
+            self._log.close()
+            raise NeuroLocError(f"{command[0]}: cannot start the node ({exc.strerror})") from None
+
+    def check_alive(self) -> None:
+        """NeuroLocError with the node's last output line if it exited."""
+        if self.proc.poll() is not None:
+            self.stop()
+            lines = [line for line in self.log_path.read_text().splitlines() if line.strip()]
+            last = lines[-1].strip() if lines else "no output"
+            raise NeuroLocError(f"neuroloc_node exited with code {self.proc.returncode}: {last}")
+
+    def stop(self) -> int:
+        """SIGINT, then SIGKILL after STOP_TIMEOUT_S; the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+
+def wait_connected(client: LiveClient, node: NodeProcess | None, timeout: float) -> None:
+    """Until the node serves and its poses reach us; the node dying or the timeout is an error."""
+    deadline = time.monotonic() + timeout
+    while not client.connected():
+        if node is not None:
+            node.check_alive()
+        if time.monotonic() > deadline:
+            where = "" if node is None else f" (log: {node.log_path})"
+            raise NeuroLocError(
+                f"no active neuroloc node on {client.publisher.topic} after {timeout:.0f} s{where}"
+            )
+        time.sleep(0.05)
+
+
+@dataclass
+class ImageSource:
+    """The bag's raw image messages, up to `max_frames`; reading stops at damage (kept in `damage`)."""
+
+    bag: Path
+    topic: str
+    max_frames: int | None
+    damage: str | None = None
+
+    def __iter__(self) -> Iterator[tuple[int, int, bytes]]:
+        store = rosbag_io.typestore()
+        count = 0
+        try:
+            for bag_time, msgtype, raw in rosbag_io.iter_raw(self.bag, self.topic):
+                if self.max_frames is not None and count >= self.max_frames:
+                    return
+                stamp = rosbag_io.stamp_ns(store.deserialize_cdr(raw, msgtype))
+                yield bag_time, stamp, raw
+                count += 1
+        except NeuroLocError as exc:
+            if not count:
+                raise
+            self.damage = str(exc)
+
+
+def publish_bag(
+    client: LiveClient,
+    source: ImageSource,
+    *,
+    rate: float,
+    lossless: bool,
+    on_sent: Callable[[int], None],
+) -> list[Sent]:
+    """Publish every image (raw CDR) at the recorded pace / rate, or one pose at a time."""
+    sent: list[Sent] = []
+    start_wall: float | None = None
+    first_bag_time = 0
+    for bag_time, stamp, raw in source:
+        if start_wall is None:
+            start_wall, first_bag_time = time.monotonic(), bag_time
+        elif not lossless:
+            due = start_wall + (bag_time - first_bag_time) / 1e9 / rate
+            time.sleep(max(0.0, due - time.monotonic()))
+        sent.append(Sent(bag_time, stamp, time.monotonic()))
+        client.publisher.publish(raw)
+        if lossless:
+            client.wait_for_pose(stamp, LOSSLESS_TIMEOUT_S)
+        on_sent(len(client.received.poses))
+    return sent
+
+
+def drain(client: LiveClient, sent: list[Sent]) -> None:
+    """Wait for the poses still in flight: until all came or none came for DRAIN_S."""
+    stamps = {s.stamp_ns for s in sent}
+    while True:
+        before = len(client.received.poses)
+        with client.received.cond:
+            client.received.cond.wait_for(lambda: stamps <= client.received.poses.keys(), DRAIN_S)
+        if stamps <= client.received.poses.keys() or len(client.received.poses) == before:
+            return
+
+
+def _rate_hz(count: int, start_s: float, end_s: float) -> float | None:
+    """`count` events per second over [start_s, end_s] (None for an empty span)."""
+    return count / (end_s - start_s) if count and end_s > start_s else None
+
+
+def live_statistics(sent: list[Sent], received: Received) -> dict[str, Any]:
+    """Latency p50/p90/max (ms), drop rate and rates (Hz) of one replay.
+
+    The input rate counts images over the publishing time; the output rate the poses from the
+    first image sent to the last pose received.
+    """
+    served = [s for s in sent if s.stamp_ns in received.poses]
+    arrivals = [received.poses[s.stamp_ns][2] for s in served]
+    ms = np.array([1e3 * (a - s.sent_s) for a, s in zip(arrivals, served, strict=True)])
+    return {
+        "sent": len(sent),
+        "served": len(served),
+        "drop_rate": 1.0 - len(served) / len(sent) if sent else 0.0,
+        "input_rate_hz": _rate_hz(len(sent) - 1, sent[0].sent_s, sent[-1].sent_s) if sent else None,
+        "output_rate_hz": _rate_hz(len(served), sent[0].sent_s, max(arrivals)) if served else None,
+        "latency_p50_ms": float(np.percentile(ms, 50)) if len(ms) else None,
+        "latency_p90_ms": float(np.percentile(ms, 90)) if len(ms) else None,
+        "latency_max_ms": float(ms.max()) if len(ms) else None,
+    }
+
+
+def served_frames(sent: list[Sent], received: Received, grid: Any) -> tuple[Predictions, np.ndarray]:
+    """The predictions of the images whose pose came back, in sending order, and their latency (ms).
+
+    The grid cell is the one on /neuroloc/grid_cell with the image's stamp, else the cell of the pose.
+    """
+    predictions, latency_ms = Predictions(), []
+    for s in sent:
+        if s.stamp_ns in received.poses:
+            position, orientation, arrived = received.poses[s.stamp_ns]
+            cell = received.grid_index.get(s.stamp_ns, int(grid.index(position[None])[0]))
+            predictions.add(s.bag_time_ns, s.stamp_ns, position, orientation, cell)
+            latency_ms.append((arrived - s.sent_s) * 1e3)
+    return predictions, np.array(latency_ms)
+
+
+@dataclass
+class ReplayResult:
+    """What a replay did: the summary (None without metrics), live statistics and damage."""
+
+    summary: dict[str, Any] | None
+    live: dict[str, Any]
+    damage: str | None
+
+
+def replay(
+    bag: Path,
+    model: Path,
+    image_topic: str,
+    gt_topic: str | None,
+    out: Path,
+    *,
+    rate: float = 1.0,
+    lossless: bool = False,
+    start_node: bool = True,
+    max_frames: int | None = None,
+    max_gap_ms: float = 50.0,
+    progress: bool = True,
+) -> ReplayResult:
+    """Replay the bag's images through the node; write the report, live.json and node.log."""
+    from tqdm import tqdm
+
+    from neuroloc_ros.export import read_metadata
+    from neuroloc_ros.inference import file_sha256
+    from neuroloc_ros.model.grid import GridSpec
+
+    if not rate > 0:
+        raise NeuroLocError(f"--rate {rate} must be positive")
+    if max_frames is not None and max_frames < 1:
+        raise NeuroLocError(f"--max-frames {max_frames} must be at least 1")
+    bag, out = Path(bag), Path(out)
+    image_type = rosbag_io.topic_type(bag, image_topic, rosbag_io.IMAGE_TYPES)
+    compressed = image_type == rosbag_io.COMPRESSED_IMAGE
+    gt, skip_reason = resolve_ground_truth(bag, gt_topic)
+    metadata = read_metadata(model)
+    grid = GridSpec.from_dict(metadata["grid"])
+    total = rosbag_io.message_counts(bag).get(image_topic) or None
+    if max_frames is not None and total is not None:
+        total = min(total, max_frames)
+    out.mkdir(parents=True, exist_ok=True)
+    env = isolated_environment(start_node)
+    domain = int(env.get("ROS_DOMAIN_ID", "0"))
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE") if k in env})
+    node = None
+    if start_node:
+        node = NodeProcess(node_command(model, image_topic, compressed, lossless), env, out / "node.log")
+    client = LiveClient(domain, image_topic, compressed)
+    source = ImageSource(bag, image_topic, max_frames)
+    try:
+        print(f"waiting for neuroloc_node (domain {domain}) to serve {image_topic} ...", file=sys.stderr)
+        wait_connected(client, node, START_TIMEOUT_S)
+        bar = tqdm(total=total, desc="replay", unit="img", file=sys.stderr, disable=not progress)
+
+        def on_sent(served: int) -> None:
+            bar.update(1)
+            bar.set_postfix(served=served, refresh=False)
+
+        try:
+            sent = publish_bag(client, source, rate=rate, lossless=lossless, on_sent=on_sent)
+            drain(client, sent)
+        finally:
+            bar.close()
+    finally:
+        client.close()
+        exit_code = node.stop() if node is not None else None
+    live = live_statistics(sent, client.received)
+    live.update({"rate": rate, "lossless": lossless, "node_started": start_node, "node_exit_code": exit_code})
+    live["ros_domain_id"] = domain
+    (out / "live.json").write_text(json.dumps(live, indent=2) + "\n")
+    predictions, latency_ms = served_frames(sent, client.received, grid)
+    meta = {
+        "model": str(model),
+        "model_sha256": file_sha256(model),
+        "variant": metadata.get("variant"),
+        "backbone": metadata.get("backbone"),
+        "input_size": metadata.get("input_size"),
+        "bag": str(bag),
+        "image_topic": image_topic,
+        "image_type": image_type,
+        "gt_topic": gt.topic if gt else None,
+        "images": len(sent),
+        "live": live,
+        "damage": source.damage,
+    }
+    summary = write_outputs(
+        out,
+        predictions,
+        gt,
+        skip_reason,
+        grid=grid,
+        scene=bag.name,
+        method=f"NeuroLoc ({metadata.get('variant')}, live)",
+        meta=meta,
+        max_gap_ns=round(max_gap_ms * 1e6),
+        extra={"latency_ms": latency_ms},
+    )
+    return ReplayResult(summary, live, source.damage)
+
+
+def format_live(live: dict[str, Any]) -> str:
+    """One line: served/sent, drop rate, rates and latency."""
+
+    def number(key: str, unit: str) -> str:
+        value = live.get(key)
+        return "-" if value is None else f"{value:.1f}{unit}"
+
+    return (
+        f"live: {live['served']}/{live['sent']} served (drop rate {100 * live['drop_rate']:.1f}%), "
+        f"input {number('input_rate_hz', ' Hz')}, output {number('output_rate_hz', ' Hz')}, latency "
+        f"p50 {number('latency_p50_ms', ' ms')}, p90 {number('latency_p90_ms', ' ms')}, "
+        f"max {number('latency_max_ms', ' ms')}"
+    )
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `neuroloc replay`."""
+    parser = subparsers.add_parser(
+        "replay",
+        help="replay a bag live through neuroloc_node (report + latency)",
+        description="Start neuroloc_node (own ROS domain and loopback discovery unless "
+        "ROS_DOMAIN_ID / ROS_AUTOMATIC_DISCOVERY_RANGE are set), publish the bag's images as recorded "
+        "CDR at the recorded pace, record /neuroloc/pose and write bag-eval's report plus latency, "
+        "drop rate and output rate (live.json, node.log).",
+    )
+    add_bag_arguments(parser)
+    parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor (%(default)s)")
+    parser.add_argument(
+        "--lossless", action="store_true", help="send each image only after the previous one's pose came back"
+    )
+    parser.add_argument(
+        "--no-start",
+        dest="start_node",
+        action="store_false",
+        help="use a running node (subscribed to the image topic) in the current ROS environment",
+    )
+    parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N images")
+    parser.add_argument("--out", type=Path, default=Path("out/replay"), help="report folder (%(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_cmd_replay)
+
+
+def run_replay(args: argparse.Namespace) -> ReplayResult:
+    """Replay with the parsed arguments, print the live line; the damage error comes last."""
+    result = replay(
+        args.bag,
+        args.model,
+        args.image_topic,
+        args.gt_topic,
+        args.out,
+        rate=args.rate,
+        lossless=args.lossless,
+        start_node=args.start_node,
+        max_frames=args.max_frames,
+        max_gap_ms=args.max_gap_ms,
+        progress=not args.quiet,
+    )
+    print(format_live(result.live))
+    print(f"outputs in {args.out}")
+    if result.damage:
+        raise NeuroLocError(
+            f"{result.damage}; report of the {result.live['sent']} images before it in {args.out}"
+        )
+    return result
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    run_replay(args)
+    return 0

@@ -1,0 +1,1 @@
+"""Training NeuroLoc: config, transforms, the torch dataset, the loop and DDP."""

@@ -1,0 +1,425 @@
+"""The training loop: seeded, resumable bit for bit, validated, checkpointed, distributed under torchrun.
+
+Files in the run directory: config.yaml (the resolved config), last.pt (every checkpoint_every
+epochs and at the end; `--resume` continues from it), best.pt (lowest median position error on the
+validation frames), history.csv (per epoch: loss terms, learned weights, validation medians,
+images/s) and training.png (the same as curves).
+
+Reproducibility: the model is initialised from `seed`; at the start of every epoch the sampler,
+the dropout RNG and the colour-jitter generator are seeded from (seed, epoch, rank) and crops from
+(seed, epoch, frame). Together with the model, optimiser and loss states in last.pt this makes a
+resumed run identical to an uninterrupted one on the CPU.
+
+Validation (`validation` in the config): the dataset's test split by default, as AtLoc and MapNet
+do, so best.pt is selected on test frames; 'tail:F' holds out the last fraction F of each training
+sequence instead; 'none' skips it (then there is no best.pt and the checkpoint has no validation).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm import tqdm
+
+from neuroloc_ros.checkpoint import Checkpoint, PoseStats, load_checkpoint, save_checkpoint
+from neuroloc_ros.data import PoseDataset
+from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.evaluation.metrics import FrameResults, summarize
+from neuroloc_ros.model import GridSpec, NeuroLocLoss, build_model, load_backbone_weights
+from neuroloc_ros.model.geometry import qexp
+from neuroloc_ros.training import distributed
+from neuroloc_ros.training.config import TrainConfig, validation_fraction, write_config
+from neuroloc_ros.training.torch_dataset import PoseImages, pose_stats
+from neuroloc_ros.training.transforms import color_jitter, normalize, to_unit
+
+TERMS = ("loss", "position", "log_quat", "grid")
+VALIDATION_KEYS = (
+    "frames",
+    "position_rmse_m",
+    "orientation_rmse_rad",
+    "median_position_m",
+    "median_rotation_deg",
+    "mean_position_m",
+    "mean_rotation_deg",
+    "grid_accuracy",
+)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """Where a finished run left its files and how it went."""
+
+    out_dir: Path
+    last: Path
+    best: Path | None
+    epochs: int
+    seconds: float
+    history: list[dict[str, Any]]
+
+
+class _Objective(nn.Module):
+    """Network and loss in one module, so DDP averages the gradients of the loss weights too."""
+
+    def __init__(self, net: nn.Module, loss: NeuroLocLoss) -> None:
+        super().__init__()
+        self.net = net
+        self.loss = loss
+
+    def forward(self, images: Tensor, targets: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        return self.loss(self.net(images), targets)
+
+
+def epoch_seed(seed: int, epoch: int, rank: int) -> int:
+    """The RNG seed of one epoch on one rank."""
+    return (seed * 1_000_003 + epoch * 7_919 + rank * 104_729) % (2**63)
+
+
+def split_validation(
+    cfg: TrainConfig, train_set: PoseDataset, test_set: PoseDataset | None
+) -> tuple[list[int], PoseDataset | None, list[int]]:
+    """(training frame indices, validation dataset, its frame indices) for cfg.validation."""
+    everything = list(range(len(train_set)))
+    if cfg.validation == "none":
+        return everything, None, []
+    if cfg.validation == "test":
+        if test_set is None:
+            raise NeuroLocError("train config: validation 'test' needs the dataset's test split")
+        return everything, test_set, list(range(len(test_set)))
+    fraction = validation_fraction(cfg.validation)
+    train, held = [], []
+    for seq in train_set.sequences():
+        members = [i for i, f in enumerate(train_set.frames) if f.sequence == seq]
+        cut = len(members) - max(1, math.ceil(fraction * len(members)))
+        train += members[:cut]
+        held += members[cut:]
+    if not train:
+        raise NeuroLocError(f"train config: validation {cfg.validation!r} leaves no training frames")
+    return train, train_set, held
+
+
+class Trainer:
+    """One training run; `fit()` runs it. `step()` is the unit `neuroloc bench train` times."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        train_set: PoseDataset,
+        test_set: PoseDataset | None,
+        out_dir: Path,
+        *,
+        progress: bool = True,
+    ) -> None:
+        self.cfg = cfg = cfg.resolved(train_set.name)
+        self.out_dir = Path(out_dir)
+        self.ctx = distributed.setup(cfg.device)
+        self.progress = progress and self.ctx.is_main
+        train_idx, val_set, val_idx = split_validation(cfg, train_set, test_set)
+        positions = train_set.positions()[train_idx]
+        self.stats: PoseStats = pose_stats(positions)
+        self.grid = GridSpec.from_positions(positions, cells=cfg.grid_cells, margin=cfg.grid_margin)
+        size = cfg.model.input_size
+        common = {"cache": cfg.cache_images, "cache_limit_mb": cfg.cache_limit_mb, "progress": self.progress}
+        self.train_images = PoseImages(
+            train_set, train_idx, self.stats, self.grid, size, train=True, seed=cfg.seed, **common
+        )
+        self.val_images = (
+            PoseImages(val_set, val_idx, self.stats, self.grid, size, train=False, **common)
+            if val_set is not None and self.ctx.is_main
+            else None
+        )
+        self.dataset_info = {
+            "name": train_set.name,
+            "root": str(train_set.root),
+            "split": train_set.split,
+            "frames": len(train_idx),
+            "validation": cfg.validation,
+        }
+        torch.manual_seed(cfg.seed)
+        self.net = build_model(cfg.model)
+        if cfg.backbone_weights:
+            load_backbone_weights(self.net, Path(cfg.backbone_weights))
+        self.loss = NeuroLocLoss(cfg.loss_alpha, cfg.loss_beta, cfg.loss_gamma)
+        self.net.to(self.ctx.device)
+        self.loss.to(self.ctx.device)
+        self.objective = distributed.wrap(_Objective(self.net, self.loss), self.ctx)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": self.net.parameters(), "weight_decay": cfg.weight_decay},
+                {"params": self.loss.parameters(), "weight_decay": 0.0},
+            ],
+            lr=cfg.lr,
+        )
+        self.sampler = DistributedSampler(
+            self.train_images,
+            num_replicas=self.ctx.world_size,
+            rank=self.ctx.rank,
+            shuffle=True,
+            seed=cfg.seed,
+        )
+        workers = cfg.num_workers
+        if workers is None:
+            workers = 0 if self.train_images.cached else min(4, os.cpu_count() or 1)
+        per_rank = len(self.sampler)
+        self.loader = DataLoader(
+            self.train_images,
+            batch_size=cfg.batch_size,
+            sampler=self.sampler,
+            num_workers=workers,
+            drop_last=per_rank > cfg.batch_size,
+            pin_memory=self.ctx.device.type == "cuda",
+        )
+        self.jitter = torch.Generator()
+        self.start_epoch = 0
+        self.best: float | None = None
+        self.history: list[dict[str, Any]] = []
+        self.validation: dict[str, Any] | None = None
+
+    # -- one step -------------------------------------------------------------------------------
+
+    def prepare(self, images: Tensor, train: bool) -> Tensor:
+        """uint8 B x 3 x S x S -> normalised float on the device (jittered when training)."""
+        x = to_unit(images.to(self.ctx.device, non_blocking=True))
+        if train and any(self.cfg.color_jitter):
+            x = color_jitter(x, self.cfg.color_jitter, self.jitter)
+        return normalize(x, self.cfg.image_mean, self.cfg.image_std)
+
+    def step(self, images: Tensor, targets: dict[str, Tensor]) -> dict[str, float]:
+        """One optimiser step on a uint8 batch and its targets; returns the loss terms."""
+        self.objective.train()
+        x = self.prepare(images, train=True)
+        targets = {k: v.to(self.ctx.device, non_blocking=True) for k, v in targets.items()}
+        total, terms = self.objective(x, targets)
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        distributed.average_buffers(self.net, self.ctx)
+        return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
+
+    # -- epochs ---------------------------------------------------------------------------------
+
+    def seed_epoch(self, epoch: int) -> None:
+        """Seed everything random in `epoch` (sampler order, crops, dropout, jitter)."""
+        seed = epoch_seed(self.cfg.seed, epoch, self.ctx.rank)
+        torch.manual_seed(seed)
+        self.jitter.manual_seed(seed)
+        self.sampler.set_epoch(epoch)
+        self.train_images.set_epoch(epoch)
+
+    def run_epoch(self, epoch: int) -> dict[str, float]:
+        """Train one epoch; returns the mean loss terms and images/s."""
+        self.seed_epoch(epoch)
+        sums = dict.fromkeys(TERMS, 0.0)
+        images_seen = 0
+        start = time.perf_counter()
+        bar = tqdm(
+            self.loader,
+            desc=f"epoch {epoch + 1}/{self.cfg.epochs}",
+            unit="batch",
+            file=sys.stderr,
+            disable=not self.progress,
+            leave=False,
+        )
+        for images, targets in bar:
+            terms = self.step(images, targets)
+            n = images.shape[0]
+            images_seen += n
+            for k in TERMS:
+                sums[k] += terms[k] * n
+            rate = images_seen * self.ctx.world_size / (time.perf_counter() - start)
+            bar.set_postfix(
+                loss=f"{terms['loss']:.3f}",
+                pos=f"{terms['position']:.3f}",
+                rot=f"{terms['log_quat']:.3f}",
+                grid=f"{terms['grid']:.3f}",
+                img_s=f"{rate:.1f}",
+            )
+        seconds = time.perf_counter() - start
+        means = {k: v / max(images_seen, 1) for k, v in sums.items()}
+        return {**means, "images_per_s": images_seen * self.ctx.world_size / seconds, "seconds": seconds}
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, Any] | None:
+        """Validation metrics of the current weights (None without validation frames)."""
+        if self.val_images is None:
+            return None
+        loader = DataLoader(self.val_images, batch_size=self.cfg.batch_size, shuffle=False)
+        self.net.eval()
+        out: dict[str, list[Tensor]] = {"position": [], "log_quat": [], "grid": []}
+        for images, _ in loader:
+            pred = self.net(self.prepare(images, train=False))
+            for k, chunks in out.items():
+                chunks.append(pred[k].float().cpu())
+        self.net.train()
+        mean, std = np.asarray(self.stats.mean), np.asarray(self.stats.std)
+        position = torch.cat(out["position"]).double().numpy() * std + mean
+        grid_position = torch.cat(out["grid"]).double().numpy() * std + mean
+        orientation = qexp(torch.cat(out["log_quat"])).double().numpy()
+        dataset, idx = self.val_images.dataset, self.val_images.indices
+        true_position = dataset.positions()[idx]
+        frames = FrameResults(
+            timestamps_ns=np.zeros(len(idx), dtype=np.int64),
+            sequence=np.array([dataset.frames[i].sequence for i in idx]),
+            true_position=true_position,
+            true_orientation=dataset.orientations()[idx],
+            pred_position=position,
+            pred_orientation=orientation,
+            true_grid_index=self.grid.index(true_position),
+            pred_grid_index=self.grid.index(grid_position),
+        )
+        summary = summarize(frames)
+        return {k: summary[k] for k in VALIDATION_KEYS}
+
+    # -- checkpoints ----------------------------------------------------------------------------
+
+    def checkpoint(self, epochs_done: int) -> Checkpoint:
+        """The run's state after `epochs_done` epochs."""
+        return Checkpoint(
+            model_config=self.cfg.model.to_dict(),
+            state_dict={k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+            pose_stats=self.stats,
+            grid=self.grid.to_dict(),
+            normalization={"mean": list(self.cfg.image_mean), "std": list(self.cfg.image_std)},
+            dataset=self.dataset_info,
+            validation=self.validation,
+            train_state={
+                "epoch": epochs_done,
+                "optimizer": self.optimizer.state_dict(),
+                "loss": {k: v.detach().cpu() for k, v in self.loss.state_dict().items()},
+                "config": self.cfg.to_dict(),
+                "best": self.best,
+                "history": self.history,
+            },
+        )
+
+    def resume(self) -> None:
+        """Continue from out_dir/last.pt (same model config required)."""
+        path = self.out_dir / "last.pt"
+        ckpt = load_checkpoint(path)
+        state = ckpt.train_state or {}
+        if ckpt.model_config != self.cfg.model.to_dict():
+            raise NeuroLocError(f"{path}: its model config differs from this run's; cannot resume")
+        if "optimizer" not in state:
+            raise NeuroLocError(f"{path}: has no training state to resume from")
+        self.net.load_state_dict(ckpt.state_dict)
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.start_epoch = int(state["epoch"])
+        self.best = state["best"]
+        self.history = list(state["history"])
+        self.validation = ckpt.validation
+
+    def fit(self) -> TrainResult:
+        """Train from start_epoch to cfg.epochs; returns where the checkpoints are."""
+        cfg, main = self.cfg, self.ctx.is_main
+        last, best = self.out_dir / "last.pt", self.out_dir / "best.pt"
+        if main:
+            write_config(cfg, self.out_dir)
+        start = time.perf_counter()
+        epochs = tqdm(
+            range(self.start_epoch, cfg.epochs),
+            desc="training",
+            unit="epoch",
+            file=sys.stderr,
+            disable=not self.progress,
+            initial=self.start_epoch,
+            total=cfg.epochs,
+        )
+        for epoch in epochs:
+            record: dict[str, Any] = {"epoch": epoch + 1, **self.run_epoch(epoch)}
+            record.update({k: float(getattr(self.loss, k).detach()) for k in ("alpha", "beta", "gamma")})
+            done = epoch + 1
+            final = done == cfg.epochs
+            if main and (done % cfg.validate_every == 0 or final):
+                validation = self.validate()
+                if validation is not None:
+                    self.validation = validation
+                    record["val_median_position_m"] = validation["median_position_m"]
+                    record["val_median_rotation_deg"] = validation["median_rotation_deg"]
+                    if self.best is None or validation["median_position_m"] < self.best:
+                        self.best = validation["median_position_m"]
+                        save_checkpoint(best, self.checkpoint(done))
+            self.history.append(record)
+            if main:
+                epochs.set_postfix(loss=f"{record['loss']:.3f}", img_s=f"{record['images_per_s']:.1f}")
+                if done % cfg.checkpoint_every == 0 or final:
+                    save_checkpoint(last, self.checkpoint(done))
+                write_history(self.history, self.out_dir)
+            distributed.barrier(self.ctx)
+        seconds = time.perf_counter() - start
+        if main and self.history:
+            plot_history(self.history, self.out_dir / "training.png")
+        return TrainResult(
+            self.out_dir, last, best if best.is_file() else None, cfg.epochs, seconds, self.history
+        )
+
+    def close(self) -> None:
+        """Leave the process group (if any)."""
+        distributed.teardown(self.ctx)
+
+
+def write_history(history: list[dict[str, Any]], out_dir: Path) -> Path:
+    """history.csv: one row per epoch."""
+    path = out_dir / "history.csv"
+    columns = list(dict.fromkeys(k for row in history for k in row))
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, columns)
+        writer.writeheader()
+        writer.writerows(history)
+    return path
+
+
+def plot_history(history: list[dict[str, Any]], path: Path) -> None:
+    """training.png: loss terms and validation medians over the epochs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [row["epoch"] for row in history]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
+    for k in TERMS:
+        left.plot(epochs, [row[k] for row in history], label=k)
+    left.set_xlabel("epoch")
+    left.set_ylabel("training loss (L1 terms unweighted)")
+    left.legend()
+    validated = [row for row in history if "val_median_position_m" in row]
+    if validated:
+        x = [row["epoch"] for row in validated]
+        right.plot(x, [row["val_median_position_m"] for row in validated], "o-", label="median m")
+        right.set_ylabel("validation median position error (m)")
+        twin = right.twinx()
+        twin.plot(x, [row["val_median_rotation_deg"] for row in validated], "s--", c="C1")
+        twin.set_ylabel("validation median rotation error (deg)")
+    right.set_xlabel("epoch")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(
+    cfg: TrainConfig,
+    train_set: PoseDataset,
+    test_set: PoseDataset | None,
+    out_dir: Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """Run (or with `resume`, continue) a training run into out_dir."""
+    trainer = Trainer(cfg, train_set, test_set, out_dir, progress=progress)
+    try:
+        if resume:
+            trainer.resume()
+        return trainer.fit()
+    finally:
+        trainer.close()

@@ -1,0 +1,83 @@
+import copy
+
+import torch
+
+from neuroloc_ros.model import ModelConfig, build_model
+from neuroloc_ros.model.hebbian import HebbianStorage, materialised_forward
+
+D, B = 24, 5
+
+
+def make_pair(seed: int = 0) -> tuple[HebbianStorage, HebbianStorage]:
+    torch.manual_seed(seed)
+    module = HebbianStorage(D, eta_max=0.5).double()
+    with torch.no_grad():
+        module.eta_raw.fill_(0.3)
+        module.memory = torch.randn(D, D, dtype=torch.float64) * 0.1  # a non-zero history
+    return module, copy.deepcopy(module)
+
+
+def test_efficient_read_and_write_equal_the_materialised_reference_in_float64():
+    efficient, reference = make_pair()
+    f = torch.relu(torch.randn(B, D, dtype=torch.float64))
+    f_eff, f_ref = f.clone().requires_grad_(), f.clone().requires_grad_()
+    weights = torch.randn(B, D, dtype=torch.float64)
+    for _ in range(2):  # the second pass reads what the first one wrote
+        out_eff = efficient(f_eff, write=True)
+        out_ref = materialised_forward(reference, f_ref, write=True)
+        torch.testing.assert_close(out_eff, out_ref, rtol=0, atol=1e-5)
+        torch.testing.assert_close(efficient.memory, reference.memory, rtol=0, atol=1e-5)
+    (out_eff * weights).sum().backward()
+    (out_ref * weights).sum().backward()
+    torch.testing.assert_close(f_eff.grad, f_ref.grad, rtol=0, atol=1e-5)
+    for (name, p_eff), p_ref in zip(efficient.named_parameters(), reference.parameters(), strict=True):
+        torch.testing.assert_close(p_eff.grad, p_ref.grad, rtol=0, atol=1e-5, msg=name)
+    assert efficient.eta_raw.grad.abs().item() > 0
+    assert not efficient.memory.requires_grad
+
+
+def test_write_matches_the_papers_update_rule_by_hand():
+    module, _ = make_pair(1)
+    before = module.memory.clone()
+    f = torch.rand(B, D, dtype=torch.float64)
+    module(f, write=True)
+    eta = module.eta().item()
+    expected = before + eta * torch.stack([torch.outer(k, k) - k[:, None] * before for k in f]).mean(0)
+    torch.testing.assert_close(module.memory, expected, rtol=0, atol=1e-12)
+
+
+def test_eta_stays_inside_its_bound():
+    module = HebbianStorage(8, eta_max=0.1)
+    for raw in (-1e4, 0.0, 1e4):
+        module.eta_raw.data.fill_(raw)
+        assert 0.0 <= module.eta().item() <= 0.1 + 1e-7
+
+
+def test_network_memory_writes_in_training_or_online_mode_only():
+    cfg = ModelConfig(variant="neuroloc", backbone="resnet18", feat_dim=32, input_size=64)
+    torch.manual_seed(0)
+    net = build_model(cfg)
+    images = torch.randn(2, 3, 64, 64)
+    net.eval()
+    first = net(images[:1])["position"]
+    assert net.memory_buffers()[0].abs().sum() == 0
+    # Frozen memory: one image's prediction does not depend on what came before or beside it.
+    torch.testing.assert_close(net(images)["position"][:1], first)
+    net.train()
+    net(images)
+    written = net.memory_buffers()[0].clone()
+    assert written.abs().sum() > 0
+    net.eval()
+    net(images)
+    torch.testing.assert_close(net.memory_buffers()[0], written)
+    net.online_memory = True
+    net(images)
+    assert not torch.equal(net.memory_buffers()[0], written)
+
+
+def test_memory_is_saved_with_the_state_dict_and_variants_without_it_have_none():
+    cfg = ModelConfig(variant="hebbian", backbone="resnet18", feat_dim=32, input_size=64)
+    net = build_model(cfg).train()
+    net(torch.randn(2, 3, 64, 64))
+    assert torch.equal(net.state_dict()["hebbian.memory"], net.memory_buffers()[0])
+    assert build_model(ModelConfig(variant="base", backbone="resnet18", feat_dim=32)).memory_buffers() == []

@@ -1,0 +1,46 @@
+import math
+
+import pytest
+import torch
+
+from neuroloc_ros.model.loss import NeuroLocLoss
+
+
+def test_initial_weights_are_the_papers():
+    loss = NeuroLocLoss()
+    assert (loss.alpha.item(), loss.beta.item(), loss.gamma.item()) == (0.0, -3.0, 0.0)
+    assert {n for n, p in loss.named_parameters() if p.requires_grad} == {"alpha", "beta", "gamma"}
+
+
+def test_loss_against_hand_computation():
+    pred = {
+        "position": torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]]),
+        "log_quat": torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]]),
+        "grid": torch.tensor([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]),
+    }
+    target = {
+        "position": torch.tensor([[1.5, 2.0, 2.0], [0.0, -3.0, 0.0]]),
+        "log_quat": torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.3]]),
+        "grid": torch.tensor([[1.0, 1.0, 1.0], [2.0, 2.0, 2.6]]),
+    }
+    loss = NeuroLocLoss(alpha=0.5, beta=-3.0, gamma=1.0)
+    total, terms = loss(pred, target)
+    l_pos = (0.5 + 0 + 1.0 + 0 + 3.0 + 0) / 6
+    l_rot = (0.1 + 0.2 + 0.3) / 6
+    l_grid = 0.6 / 6
+    assert terms["position"].item() == pytest.approx(l_pos)
+    assert terms["log_quat"].item() == pytest.approx(l_rot)
+    assert terms["grid"].item() == pytest.approx(l_grid)
+    expected = l_pos * math.exp(-0.5) + 0.5 + l_rot * math.exp(3.0) - 3.0 + l_grid * math.exp(-1.0) + 1.0
+    assert total.item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_weights_learn_towards_the_error_scale():
+    loss = NeuroLocLoss()
+    pred = {k: torch.zeros(4, 3) for k in ("position", "log_quat", "grid")}
+    target = {k: torch.full((4, 3), 0.5) for k in pred}
+    total, _ = loss(pred, target)
+    total.backward()
+    # d/ds (e^-s L + s) = 1 - e^-s L: at alpha = 0, L = 0.5 -> +0.5; at beta = -3 -> 1 - 0.5 e^3 < 0.
+    assert loss.alpha.grad.item() == pytest.approx(0.5)
+    assert loss.beta.grad.item() == pytest.approx(1 - 0.5 * math.exp(3.0), rel=1e-6)

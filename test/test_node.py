@@ -1,0 +1,525 @@
+"""neuroloc_node in its own process; publishers, subscribers and parameter clients in this one."""
+
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Int32
+from visualization_msgs.msg import Marker
+
+from msg_adapters.image import ENCODINGS, compressed_to_rgb, image_to_rgb, rgb_to_compressed, rgb_to_image
+from msg_adapters.pose import quat_to_matrix, xyzw_to_wxyz
+from neuroloc_ros.export import export_untrained
+from neuroloc_ros.inference import Localizer, file_sha256
+from neuroloc_ros.model.grid import GridSpec
+from neuroloc_ros.node_params import FALLBACK_COVARIANCE_DIAGONAL
+
+NODE = str(Path(sys.executable).parent / "neuroloc_node")
+EXTRINSIC = [0.1, -0.2, 0.3, 0.0, 0.0, 0.38268343, 0.92387953]  # 45 deg about z
+TIMEOUT = 30.0
+
+
+def key_of(msg: object) -> tuple[int, int]:
+    return msg.header.stamp.sec, msg.header.stamp.nanosec
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float = TIMEOUT, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def start_node(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [NODE, "--ros-args", *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+
+
+def stop_node(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(2)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return proc.communicate()[0]
+
+
+class Probe:
+    """The test side: image publishers, output subscribers, parameter and lifecycle clients."""
+
+    def __init__(self, domain: int) -> None:
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("neuroloc_probe", context=self.context)
+        self.lock = threading.Lock()
+        self.poses: dict[tuple[int, int], PoseStamped] = {}
+        self.covs: dict[tuple[int, int], PoseWithCovarianceStamped] = {}
+        self.markers: dict[tuple[int, int], Marker] = {}
+        self.indices: list[int] = []
+        self.diagnostics: list[dict[str, str]] = []
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
+        self.raw = self.node.create_publisher(Image, "image", reliable)
+        self.compressed = self.node.create_publisher(CompressedImage, "image/compressed", reliable)
+        sub = self.node.create_subscription
+        sub(PoseStamped, "/neuroloc/pose", self._keep(self.poses), reliable)
+        sub(PoseWithCovarianceStamped, "/neuroloc/pose_with_covariance", self._keep(self.covs), latched)
+        sub(Marker, "/neuroloc/grid_cell", self._keep(self.markers), reliable)
+        sub(Int32, "/neuroloc/grid_index", lambda m: self.indices.append(m.data), reliable)
+        sub(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
+        self.set_client = self.node.create_client(SetParameters, "/neuroloc/set_parameters")
+        self.get_client = self.node.create_client(GetParameters, "/neuroloc/get_parameters")
+        self.lifecycle = self.node.create_client(ChangeState, "/neuroloc/change_state")
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+        self.next_stamp = 1
+
+    def _keep(self, store: dict) -> Callable:
+        def keep(msg: object) -> None:
+            with self.lock:
+                store[key_of(msg)] = msg
+
+        return keep
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name == "neuroloc: localizer":
+                self.diagnostics.append({kv.key: kv.value for kv in status.values} | {"level": status.level})
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.thread.join(timeout=10)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+    def diag(self, predicate: Callable[[dict], bool] = lambda d: True, what: str = "diagnostics") -> dict:
+        """The first diagnostics report from now on that satisfies `predicate`."""
+        start = len(self.diagnostics)
+        found: list[dict] = []
+
+        def check() -> bool:
+            found[:] = [d for d in self.diagnostics[start:] if predicate(d)]
+            return bool(found)
+
+        wait_until(check, what=what)
+        return found[0]
+
+    def latest(self) -> dict:
+        """The newest diagnostics report already received."""
+        wait_until(lambda: bool(self.diagnostics), what="diagnostics")
+        return self.diagnostics[-1]
+
+    def wait_active(self) -> None:
+        self.diag(lambda d: d["state"] == "active", "the node to be active")
+        wait_until(lambda: self.raw.get_subscription_count() > 0, what="the node's image subscription")
+        wait_until(lambda: self.node.count_publishers("/neuroloc/pose") > 0, what="the pose publisher")
+
+    def _call(self, client: object, request: object) -> object:
+        assert client.wait_for_service(timeout_sec=TIMEOUT)
+        future = client.call_async(request)
+        wait_until(future.done, what="a service reply")
+        return future.result()
+
+    def set(self, **values: object) -> list:
+        request = SetParameters.Request(
+            parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
+        )
+        return self._call(self.set_client, request).results
+
+    def get(self, name: str) -> object:
+        reply = self._call(self.get_client, GetParameters.Request(names=[name]))
+        return parameter_value_to_python(reply.values[0])
+
+    def transition(self, transition_id: int) -> bool:
+        request = ChangeState.Request(transition=Transition(id=transition_id))
+        return self._call(self.lifecycle, request).success
+
+    def stamp(self) -> tuple[int, int]:
+        self.next_stamp += 1
+        return self.next_stamp, 1000 * self.next_stamp
+
+    def send(self, msg: Image | CompressedImage) -> tuple[int, int]:
+        key = self.stamp()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = key
+        msg.header.frame_id = "camera"
+        (self.compressed if isinstance(msg, CompressedImage) else self.raw).publish(msg)
+        return key
+
+    def pose_for(self, msg: Image | CompressedImage) -> PoseStamped:
+        """Publish `msg` (again every second: the node's QoS is best effort) until its pose arrives."""
+        key = self.send(msg)
+        deadline = time.monotonic() + TIMEOUT
+        while time.monotonic() < deadline:
+            try:
+                wait_until(lambda: key in self.poses, timeout=1.0)
+                return self.poses[key]
+            except AssertionError:
+                (self.compressed if isinstance(msg, CompressedImage) else self.raw).publish(msg)
+        raise AssertionError(f"no pose for the image stamped {key}")
+
+
+def image_msg(rgb: np.ndarray, encoding: str = "rgb8", pad: int = 0) -> Image:
+    step, data = rgb_to_image(rgb, encoding)
+    if pad:
+        rows = np.frombuffer(data, np.uint8).reshape(rgb.shape[0], step)
+        data = np.concatenate([rows, np.full((rgb.shape[0], pad), 7, np.uint8)], axis=1).tobytes()
+    msg = Image(encoding=encoding, height=rgb.shape[0], width=rgb.shape[1], step=step + pad)
+    msg.data = data
+    return msg
+
+
+def compressed_msg(rgb: np.ndarray, fmt: str) -> CompressedImage:
+    msg = CompressedImage()
+    msg.format, msg.data = rgb_to_compressed(rgb, fmt)
+    return msg
+
+
+def scene(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def pose_matrix(position: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = quat_to_matrix(quat_wxyz)
+    m[:3, 3] = position
+    return m
+
+
+def message_matrix(pose: PoseStamped) -> np.ndarray:
+    p, o = pose.pose.position, pose.pose.orientation
+    return pose_matrix(np.array([p.x, p.y, p.z]), xyzw_to_wxyz([o.x, o.y, o.z, o.w]))
+
+
+def expected_matrix(localizer: Localizer, rgb: np.ndarray, extrinsic: list[float]) -> np.ndarray:
+    """world<-camera from the model, times camera<-base from the extrinsic, as 4 x 4 matrices."""
+    pred = localizer.predict(rgb)
+    ext = np.asarray(extrinsic)
+    return pose_matrix(pred.position[0], pred.orientation_wxyz[0]) @ pose_matrix(
+        ext[:3], xyzw_to_wxyz(ext[3:])
+    )
+
+
+def assert_pose(pose: PoseStamped, expected: np.ndarray) -> None:
+    np.testing.assert_allclose(message_matrix(pose), expected, atol=2e-4)
+
+
+@pytest.fixture(scope="module")
+def other_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("other_model") / "other.pt"
+    return export_untrained(out, variant="neuroloc", backbone="resnet18", feat_dim=64, input_size=64, seed=1)
+
+
+@pytest.fixture(scope="module")
+def localizer(tiny_model: Path) -> Localizer:
+    return Localizer(tiny_model)
+
+
+@pytest.fixture(scope="module")
+def probe(ros_domain_module: int, tiny_model: Path) -> Iterator[Probe]:
+    extrinsic = "[" + ",".join(str(v) for v in EXTRINSIC) + "]"
+    proc = start_node("-p", f"model_path:={tiny_model}", "-p", f"camera_to_base:={extrinsic}")
+    probe = Probe(ros_domain_module)
+    probe.proc = proc
+    try:
+        probe.wait_active()
+        yield probe
+    finally:
+        probe.close()
+        output = stop_node(proc)
+        print(output)
+
+
+@pytest.fixture
+def raw_input(probe: Probe) -> Probe:
+    """The node on raw input, as started."""
+    assert all(r.successful for r in probe.set(input_transport="raw", global_frame_id="map", max_rate_hz=0.0))
+    wait_until(lambda: probe.raw.get_subscription_count() > 0, what="the raw subscription")
+    return probe
+
+
+def test_poses_carry_stamps_map_frame_and_model_output_with_extrinsic(raw_input, localizer, tiny_model):
+    probe = raw_input
+    for seed in range(3):
+        rgb = scene(seed)
+        pose = probe.pose_for(image_msg(rgb))
+        assert pose.header.frame_id == "map"
+        key = key_of(pose)
+        assert_pose(pose, expected_matrix(localizer, rgb, EXTRINSIC))
+        wait_until(lambda key=key: key in probe.covs and key in probe.markers, what="covariance and marker")
+        cov = np.asarray(probe.covs[key].pose.covariance).reshape(6, 6)
+        # The untrained model has no validation statistics, so the documented fallback applies.
+        np.testing.assert_allclose(cov, np.diag(FALLBACK_COVARIANCE_DIAGONAL))
+        assert probe.covs[key].header.frame_id == "map"
+        np.testing.assert_allclose(message_matrix(probe.covs[key].pose), message_matrix(pose))
+        pred = localizer.predict(rgb)
+        marker = probe.markers[key]
+        assert marker.type == Marker.CUBE
+        assert marker.id == int(pred.grid_index[0])
+        assert marker.header.frame_id == "map"
+        center = [marker.pose.position.x, marker.pose.position.y, marker.pose.position.z]
+        np.testing.assert_allclose(center, pred.grid_center[0], atol=1e-6)
+        size = GridSpec.from_dict(localizer.metadata["grid"]).cell_size
+        np.testing.assert_allclose([marker.scale.x, marker.scale.y, marker.scale.z], size)
+        wait_until(lambda pred=pred: int(pred.grid_index[0]) in probe.indices, what="grid index")
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_every_encoding_gives_the_pose_of_the_converted_image(raw_input, localizer, encoding):
+    rgb = scene(10)
+    if encoding in ("mono8", "8UC1", "mono16"):
+        rgb = np.repeat(rgb[..., :1], 3, axis=2)  # gray images convert exactly
+    msg = image_msg(rgb, encoding, pad=5)
+    converted = image_to_rgb(msg.encoding, msg.height, msg.width, msg.step, 0, msg.data)
+    if not encoding.startswith("bayer_"):
+        np.testing.assert_array_equal(converted, rgb)  # so the pose is the rgb8 image's
+    assert_pose(raw_input.pose_for(msg), expected_matrix(localizer, converted, EXTRINSIC))
+
+
+@pytest.mark.parametrize("fmt", ["png", "jpeg"])
+def test_compressed_input(probe, localizer, fmt):
+    assert probe.set(input_transport="compressed")[0].successful
+    wait_until(lambda: probe.compressed.get_subscription_count() > 0, what="the compressed subscription")
+    rgb = scene(20)
+    msg = compressed_msg(rgb, fmt)
+    decoded = compressed_to_rgb(msg.format, msg.data)
+    if fmt == "png":
+        np.testing.assert_array_equal(decoded, rgb)
+    assert_pose(probe.pose_for(msg), expected_matrix(localizer, decoded, EXTRINSIC))
+    assert probe.set(input_transport="raw")[0].successful
+
+
+def bad_raw_messages() -> list[tuple[Image, str]]:
+    good = image_msg(scene(30))
+    short = image_msg(scene(30))
+    short.data = bytes(short.data)[:-10]
+    narrow = image_msg(scene(30))
+    narrow.step = 10
+    unknown = image_msg(scene(30))
+    unknown.encoding = "yuv422"
+    empty = Image(encoding="rgb8", height=0, width=0, step=0)
+    assert good.data
+    return [
+        (short, "does not fit height"),
+        (narrow, "step 10 is smaller than width"),
+        (unknown, "unsupported encoding 'yuv422'"),
+        (empty, "is empty"),
+    ]
+
+
+def test_bad_messages_are_counted_and_later_frames_served(raw_input, localizer):
+    probe = raw_input
+    rejected = int(probe.latest()["rejected"])
+    for msg, problem in bad_raw_messages():
+        probe.send(msg)
+        report = probe.diag(lambda d, n=rejected: int(d["rejected"]) > n, f"rejecting {problem}")
+        assert problem in report["last_error"]
+        rejected = int(report["rejected"])
+    rgb = scene(31)
+    assert_pose(probe.pose_for(image_msg(rgb)), expected_matrix(localizer, rgb, EXTRINSIC))
+    assert probe.proc.poll() is None
+
+
+def test_corrupt_compressed_data_is_rejected(probe, localizer):
+    assert probe.set(input_transport="compressed")[0].successful
+    wait_until(lambda: probe.compressed.get_subscription_count() > 0, what="the compressed subscription")
+    before = int(probe.latest()["rejected"])
+    bad = CompressedImage(format="jpeg")
+    bad.data = b"\xff\xd8 definitely not a jpeg"
+    probe.send(bad)
+    report = probe.diag(lambda d: int(d["rejected"]) > before, "rejecting corrupt jpeg")
+    assert "could not decode" in report["last_error"]
+    rgb = scene(32)
+    msg = compressed_msg(rgb, "png")
+    assert_pose(probe.pose_for(msg), expected_matrix(localizer, rgb, EXTRINSIC))
+    assert probe.set(input_transport="raw")[0].successful
+
+
+def test_accepted_parameters_apply_live(raw_input):
+    probe = raw_input
+    results = probe.set(global_frame_id="world", pose_covariance_diagonal=[0.5, 0.5, 0.5, 0.1, 0.1, 0.2])
+    assert all(r.successful for r in results)
+    pose = probe.pose_for(image_msg(scene(40)))
+    assert pose.header.frame_id == "world"
+    key = key_of(pose)
+    wait_until(lambda: key in probe.covs, what="covariance")
+    variances = np.diag(np.reshape(probe.covs[key].pose.covariance, (6, 6)))
+    np.testing.assert_allclose(variances, [0.5, 0.5, 0.5, 0.1, 0.1, 0.2])
+    assert probe.set(pose_covariance_diagonal=[])[0].successful  # back to the model's statistics
+    key = key_of(probe.pose_for(image_msg(scene(42))))
+    wait_until(lambda: key in probe.covs, what="covariance")
+    variances = np.diag(np.reshape(probe.covs[key].pose.covariance, (6, 6)))
+    np.testing.assert_allclose(variances, FALLBACK_COVARIANCE_DIAGONAL)
+    assert probe.set(publish_grid=False)[0].successful
+    pose = probe.pose_for(image_msg(scene(41)))
+    time.sleep(0.5)
+    assert key_of(pose) not in probe.markers
+    assert all(r.successful for r in probe.set(global_frame_id="map", publish_grid=True))
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "reason"),
+    [
+        ("device", "gpu", "not one of cpu, cuda, auto"),
+        ("input_transport", "theora", "not one of raw, compressed"),
+        ("image_qos", "best", "not one of sensor_data"),
+        ("camera_to_base", [0.0, 0.0, 0.0], "needs 7 finite numbers"),
+        ("camera_to_base", [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "zero norm"),
+        ("pose_covariance_diagonal", [1.0, 1.0, 1.0, 1.0, 1.0, -1.0], "must all be > 0"),
+        ("pose_covariance_diagonal", "large", "needs 6 finite numbers"),
+        ("num_threads", 999, "out of range"),
+        ("max_rate_hz", -1.0, "out of range"),
+        ("global_frame_id", "", "must not be empty"),
+        ("autostart", False, "read-only"),
+    ],
+)
+def test_bad_parameters_are_rejected_with_a_reason(raw_input, name, value, reason):
+    probe = raw_input
+    old = probe.get(name)
+    result = probe.set(**{name: value})[0]
+    assert not result.successful
+    assert reason in result.reason
+    assert probe.get(name) == old
+
+
+def test_model_swap_succeeds_and_a_bad_one_keeps_the_old_model(
+    raw_input, localizer, tiny_model, other_model, tmp_path
+):
+    probe = raw_input
+    rgb = scene(50)
+    other = Localizer(other_model)
+    assert not np.allclose(other.predict(rgb).position, localizer.predict(rgb).position)
+    try:
+        result = probe.set(model_path=str(other_model))[0]
+        assert result.successful, result.reason
+        assert_pose(probe.pose_for(image_msg(rgb)), expected_matrix(other, rgb, EXTRINSIC))
+        assert probe.diag()["model_sha256"] == file_sha256(other_model)
+
+        corrupt = tmp_path / "corrupt.pt"
+        corrupt.write_bytes(other_model.read_bytes()[:5000])
+        for bad in (corrupt, tmp_path / "missing.pt"):
+            result = probe.set(model_path=str(bad))[0]
+            assert not result.successful
+            assert "model not swapped" in result.reason
+            assert str(bad) in result.reason
+            assert probe.get("model_path") == str(other_model)
+            assert_pose(probe.pose_for(image_msg(rgb)), expected_matrix(other, rgb, EXTRINSIC))
+    finally:
+        assert probe.set(model_path=str(tiny_model))[0].successful
+    assert probe.diag()["model_sha256"] == file_sha256(tiny_model)
+
+
+def rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+def flood(probe: Probe, seconds: float, hz: float = 100.0) -> None:
+    msgs = [image_msg(scene(60 + k, 240, 320)) for k in range(4)]
+    start = time.monotonic()
+    for k in range(int(seconds * hz)):
+        time.sleep(max(0.0, start + k / hz - time.monotonic()))
+        probe.send(msgs[k % len(msgs)])
+
+
+def test_flood_of_100_hz_is_served_by_dropping(raw_input):
+    probe = raw_input
+    pid = probe.proc.pid
+    flood(probe, 1.0)  # warm up allocations before the memory baseline
+    rss_start = rss_kb(pid)
+    first = len(probe.diagnostics)
+    flood(probe, 4.5)
+    # Reports whose one-second window lay inside the flood.
+    uncapped = probe.diagnostics[first + 1 :]
+    assert probe.set(max_rate_hz=10.0)[0].successful
+    first = len(probe.diagnostics)
+    flood(probe, 4.5)
+    capped = probe.diagnostics[first + 1 :]
+    rss_end = rss_kb(pid)
+    assert probe.set(max_rate_hz=0.0)[0].successful
+    assert probe.proc.poll() is None
+
+    assert rss_end - rss_start < 60_000, f"RSS grew from {rss_start} kB to {rss_end} kB"
+    assert len(uncapped) >= 2
+    assert len(capped) >= 2
+    # Uncapped, the one worker is busy nearly all the time: output rate x latency is about 1.
+    busy = [float(d["output_rate_hz"]) * float(d["latency_mean_ms"]) / 1000.0 for d in uncapped]
+    assert 0.2 < float(np.median(busy)) < 1.15, busy
+    # Capped at 10 Hz, it serves at most that and drops the rest.
+    rates = [float(d["output_rate_hz"]) for d in capped]
+    assert 0.0 < float(np.median(rates)) <= 11.0, rates
+    assert int(capped[-1]["dropped"]) > int(capped[0]["dropped"])
+    # Every frame was served, dropped or rejected once the node has caught up.
+    idle = probe.diag(lambda d: float(d["input_rate_hz"]) == 0.0, "an idle report")
+    handled = int(idle["served"]) + int(idle["dropped"]) + int(idle["rejected"]) + int(idle["failed"])
+    assert int(idle["received"]) == handled
+
+
+def test_start_up_failures_end_in_one_line_and_a_non_zero_exit(ros_domain, tiny_model, tmp_path):
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"PK\x03\x04 not really a zip file")
+    cases = [
+        ([f"model_path:={tmp_path / 'missing.pt'}"], [str(tmp_path / "missing.pt"), "no such model file"]),
+        ([f"model_path:={corrupt}"], [str(corrupt), "corrupt"]),
+        ([f"model_path:={tiny_model}", "device:=gpu"], ["device 'gpu' is not one of cpu, cuda, auto"]),
+    ]
+    # Started together: each process spends most of its life importing torch.
+    procs = [start_node(*(a for value in values for a in ("-p", value))) for values, _ in cases]
+    for proc, (_, expected) in zip(procs, cases, strict=True):
+        output = proc.communicate(timeout=120)[0]
+        assert proc.returncode != 0
+        lines = [line for line in output.splitlines() if line.strip()]
+        assert len(lines) == 1, output
+        assert all(text in lines[0] for text in expected), lines[0]
+
+
+def test_without_autostart_a_lifecycle_manager_drives_it(ros_domain, tiny_model, localizer, tmp_path):
+    missing = tmp_path / "later.pt"
+    proc = start_node("-p", f"model_path:={missing}", "-p", "autostart:=false")
+    probe = Probe(ros_domain)
+    try:
+        assert probe.diag()["state"] == "unconfigured"
+        # A failed configure leaves the node up and unconfigured, reporting why.
+        assert not probe.transition(Transition.TRANSITION_CONFIGURE)
+        report = probe.diag()
+        assert report["state"] == "unconfigured"
+        assert "no such model file" in report["last_error"]
+        assert proc.poll() is None
+
+        assert probe.set(model_path=str(tiny_model))[0].successful
+        assert probe.transition(Transition.TRANSITION_CONFIGURE)
+        assert probe.diag()["state"] == "inactive"
+        assert probe.transition(Transition.TRANSITION_ACTIVATE)
+        probe.wait_active()
+        rgb = scene(70)
+        assert_pose(probe.pose_for(image_msg(rgb)), expected_matrix(localizer, rgb, [0, 0, 0, 0, 0, 0, 1]))
+        assert probe.transition(Transition.TRANSITION_DEACTIVATE)
+        wait_until(lambda: probe.raw.get_subscription_count() == 0, what="the node to unsubscribe")
+    finally:
+        probe.close()
+        output = stop_node(proc)
+    assert proc.returncode == 0, output
+    assert "Traceback" not in output

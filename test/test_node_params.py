@@ -1,0 +1,58 @@
+from dataclasses import replace
+
+import pytest
+
+from neuroloc_ros.node_params import (
+    FALLBACK_COVARIANCE_DIAGONAL,
+    NodeSettings,
+    covariance_diagonal,
+    parameter_specs,
+)
+
+
+def defaults() -> dict:
+    return {spec.name: spec.default for spec in parameter_specs()}
+
+
+def test_defaults_are_valid_and_described():
+    settings = NodeSettings.from_values(defaults())
+    assert settings.model_path.endswith("models/demo.pt")
+    assert settings.pose_covariance_diagonal is None
+    assert settings.camera_to_base == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+    assert all(spec.description for spec in parameter_specs())
+    assert {spec.name for spec in parameter_specs()} == set(defaults())
+
+
+def test_covariance_comes_from_validation_rmse_squared():
+    settings = NodeSettings.from_values(defaults())
+    metadata = {"validation": {"position_rmse_m": [0.5, 1.0, 2.0], "orientation_rmse_rad": [0.1, 0.2, 0.3]}}
+    assert covariance_diagonal(settings, metadata) == pytest.approx([0.25, 1.0, 4.0, 0.01, 0.04, 0.09])
+
+
+@pytest.mark.parametrize(
+    "validation",
+    [None, {}, {"position_rmse_m": [1.0, 1.0], "orientation_rmse_rad": [0.1, 0.1, 0.1]}],
+)
+def test_covariance_falls_back_without_usable_statistics(validation):
+    settings = NodeSettings.from_values(defaults())
+    assert covariance_diagonal(settings, {"validation": validation}) == FALLBACK_COVARIANCE_DIAGONAL
+
+
+def test_covariance_parameter_wins():
+    settings = replace(NodeSettings.from_values(defaults()), pose_covariance_diagonal=(1.0,) * 6)
+    metadata = {"validation": {"position_rmse_m": [0.5] * 3, "orientation_rmse_rad": [0.1] * 3}}
+    assert covariance_diagonal(settings, metadata) == (1.0,) * 6
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "reason"),
+    [
+        ("camera_to_base", [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0, 1.0], "finite"),
+        ("base_frame_id", "  ", "must not be empty"),
+        ("max_rate_hz", float("inf"), "must be >= 0"),
+        ("pose_covariance_diagonal", [1.0, 2.0], "needs 6 finite numbers"),
+    ],
+)
+def test_bad_values_raise_with_a_reason(name, value, reason):
+    with pytest.raises(ValueError, match=reason):
+        NodeSettings.from_values(defaults() | {name: value})

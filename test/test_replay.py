@@ -1,0 +1,149 @@
+"""`neuroloc replay`: the live node's poses equal bag-eval's, latency and drops are reported."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_bag_eval import IMAGE_TOPIC, write_bag
+
+from neuroloc_ros.cli import main
+
+NODE = str(Path(sys.executable).with_name("neuroloc_node"))
+
+
+def per_frame(out: Path) -> dict[int, dict[str, float]]:
+    with (out / "per_frame.csv").open() as handle:
+        return {
+            int(r["timestamp_ns"]): {k: float(v) for k, v in r.items() if k != "sequence"}
+            for r in csv.DictReader(handle)
+        }
+
+
+def pose_columns(row: dict[str, float]) -> list[float]:
+    return [row[k] for k in ("pred_x", "pred_y", "pred_z", "pred_qw", "pred_qx", "pred_qy", "pred_qz")]
+
+
+@pytest.fixture
+def offline(tmp_path: Path, tiny_model: Path) -> tuple[Path, dict[int, dict[str, float]]]:
+    """A compressed-image bag and bag-eval's per-frame results on it."""
+    bag = write_bag(tmp_path / "bag", frames=10, compressed=True)
+    out = tmp_path / "offline"
+    assert main(["bag-eval", str(bag), "--model", str(tiny_model), "--out", str(out), "--quiet"]) == 0
+    return bag, per_frame(out)
+
+
+def test_lossless_replay_equals_bag_eval(ros_domain: int, tmp_path: Path, tiny_model: Path, offline) -> None:
+    bag, expected = offline
+    out = tmp_path / "live"
+    argv = ["replay", str(bag), "--model", str(tiny_model), "--lossless", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    live = per_frame(out)
+    assert live.keys() == expected.keys()
+    for stamp, row in live.items():
+        np.testing.assert_allclose(pose_columns(row), pose_columns(expected[stamp]), atol=1e-5)
+        assert row["pred_grid_index"] == expected[stamp]["pred_grid_index"]
+        assert row["latency_ms"] > 0
+    stats = json.loads((out / "live.json").read_text())
+    assert (stats["sent"], stats["served"], stats["drop_rate"]) == (10, 10, 0.0)
+    assert stats["latency_p50_ms"] <= stats["latency_p90_ms"] <= stats["latency_max_ms"]
+    report = json.loads((out / "report.json").read_text())
+    assert report["meta"]["live"] == stats
+    assert stats["node_started"]
+    assert "[neuroloc]" in (out / "node.log").read_text()
+
+
+def test_replay_into_a_running_node(
+    ros_domain: int, tmp_path: Path, tiny_model: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Raw-image bags into a node the user started (--no-start): at a rate, whatever it serves
+    # matches bag-eval; a truncated bag is replayed up to the cut, reported, then named.
+    bag = write_bag(tmp_path / "bag", frames=10)
+    offline = tmp_path / "offline"
+    assert main(["bag-eval", str(bag), "--model", str(tiny_model), "--out", str(offline), "--quiet"]) == 0
+    expected = per_frame(offline)
+    cut = write_bag(tmp_path / "cut", frames=12, size=(240, 320))
+    mcap = cut / "cut.mcap"
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size * 2 // 3])
+    node = subprocess.Popen(
+        [
+            NODE,
+            "--ros-args",
+            "-p",
+            f"model_path:={tiny_model}",
+            "-p",
+            "image_qos:=reliable",
+            "-r",
+            f"image:={IMAGE_TOPIC}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    out, cut_out = tmp_path / "live", tmp_path / "cut_live"
+    try:
+        argv = [
+            "replay",
+            str(bag),
+            "--model",
+            str(tiny_model),
+            "--no-start",
+            "--rate",
+            "2",
+            "--out",
+            str(out),
+        ]
+        assert main([*argv, "--quiet"]) == 0
+        capsys.readouterr()
+        argv = [
+            "replay",
+            str(cut),
+            "--model",
+            str(tiny_model),
+            "--no-start",
+            "--lossless",
+            "--out",
+            str(cut_out),
+        ]
+        assert main([*argv, "--quiet"]) == 2
+        assert node.poll() is None
+    finally:
+        node.send_signal(2)
+        assert node.wait(30) == 0
+    stats = json.loads((out / "live.json").read_text())
+    assert stats["sent"] == 10
+    assert 0.0 <= stats["drop_rate"] < 1.0
+    assert stats["served"] == round(10 * (1 - stats["drop_rate"]))
+    live = per_frame(out)
+    assert len(live) == stats["served"]
+    for stamp, row in live.items():
+        np.testing.assert_allclose(pose_columns(row), pose_columns(expected[stamp]), atol=1e-5)
+    assert not (out / "node.log").exists()
+
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    stats = json.loads((cut_out / "live.json").read_text())
+    assert 0 < stats["sent"] == stats["served"] < 12
+    assert err.startswith(f"neuroloc: error: {cut}: bag is corrupt or truncated (mcap file cut off")
+    assert err.endswith(f"report of the {stats['sent']} images before it in {cut_out}")
+    report = json.loads((cut_out / "report.json").read_text())
+    assert len(per_frame(cut_out)) + report["meta"]["skipped_without_ground_truth"] == stats["sent"]
+
+
+def test_demo_short_run(ros_domain: int, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # The bundled bag and model (bags/demo/, models/demo.pt), 12 frames one pose at a time.
+    out = tmp_path / "demo"
+    assert main(["demo", "--max-frames", "12", "--lossless", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "demo: replaying" in printed
+    assert "Method" in printed
+    assert "live: 12/12 served (drop rate 0.0%)" in printed
+    report = json.loads((out / "report.json").read_text())
+    assert report["meta"]["model"].endswith("models/demo.pt")
+    assert report["meta"]["images"] == 12
+    assert (
+        next(iter(report["methods"].values()))["frames"] + report["meta"]["skipped_without_ground_truth"]
+        == 12
+    )
+    assert (out / "report.png").stat().st_size > 0

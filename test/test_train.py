@@ -1,0 +1,157 @@
+"""`neuroloc train`: paper defaults, YAML and overrides, transforms, a short run, resume bit for bit."""
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from neuroloc_ros.checkpoint import load_checkpoint
+from neuroloc_ros.cli import main
+from neuroloc_ros.data import open_dataset
+from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.model.grid import GridSpec
+from neuroloc_ros.model.preprocess import resize_center_crop
+from neuroloc_ros.training.config import TrainConfig, load_config
+from neuroloc_ros.training.transforms import (
+    center_crop,
+    color_jitter,
+    hsv_to_rgb,
+    resize_short_edge,
+    rgb_to_hsv,
+)
+
+TINY = ["--backbone", "resnet18", "--feat-dim", "64", "--input-size", "32", "--batch-size", "8"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models train faster on one thread than on two contended cores; restored afterwards."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def train_cli(scene: Path, out: Path, *extra: str) -> None:
+    args = ["train", "7scenes", str(scene), *TINY, "--lr", "1e-3", "--out", str(out), "--quiet"]
+    assert main([*args, "--set", "num_workers=0", *extra]) == 0
+
+
+def test_defaults_are_the_papers():
+    cfg = TrainConfig()
+    assert (cfg.lr, cfg.batch_size, cfg.weight_decay, cfg.model.dropout) == (3e-5, 128, 5e-3, 0.5)
+    assert (cfg.loss_alpha, cfg.loss_beta, cfg.loss_gamma, cfg.grid_cells) == (0.0, -3.0, 0.0, 40)
+    assert (cfg.model.backbone, cfg.model.feat_dim, cfg.model.input_size) == ("resnet34", 2048, 256)
+    assert cfg.resolved("robotcar").color_jitter == (0.7, 0.7, 0.7, 0.5)
+    assert cfg.resolved("7scenes").color_jitter == (0.0, 0.0, 0.0, 0.0)
+
+
+def test_yaml_then_overrides_and_the_written_config_round_trips(tmp_path: Path):
+    path = tmp_path / "run.yaml"
+    path.write_text("lr: 0.01\ncolor_jitter: [0.1, 0.2, 0.3, 0.4]\nmodel:\n  feat_dim: 128\n")
+    cfg = load_config(path, {"model.feat_dim": 64, "epochs": 3})
+    assert (cfg.lr, cfg.model.feat_dim, cfg.epochs, cfg.model.backbone) == (0.01, 64, 3, "resnet34")
+    assert cfg.color_jitter == (0.1, 0.2, 0.3, 0.4)
+    saved = tmp_path / "saved.yaml"
+    saved.write_text(yaml.safe_dump(cfg.to_dict()))
+    assert load_config(saved, {}) == cfg
+
+
+def test_bad_config_files_name_the_file_and_line(tmp_path: Path):
+    unknown = tmp_path / "unknown.yaml"
+    unknown.write_text("lr: 0.1\nlearning_rate: 3\n")
+    with pytest.raises(NeuroLocError, match=f"{unknown}: unknown keys learning_rate"):
+        load_config(unknown, {})
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("lr: 0.1\nmodel: [unclosed\n")
+    with pytest.raises(NeuroLocError, match=f"{broken}:3: malformed YAML"):
+        load_config(broken, {})
+    typed = tmp_path / "typed.yaml"
+    typed.write_text("epochs: many\n")
+    with pytest.raises(NeuroLocError, match="epochs = 'many' should be int"):
+        load_config(typed, {})
+
+
+def test_resize_and_centre_crop_match_the_exported_preprocessing():
+    rgb = np.random.default_rng(0).integers(0, 256, size=(60, 100, 3), dtype=np.uint8)
+    ours = center_crop(resize_short_edge(rgb, 32), 32).float()
+    exported = resize_center_crop(torch.from_numpy(rgb).permute(2, 0, 1)[None].float(), 32)[0]
+    assert ours.shape == (3, 32, 32)
+    assert torch.max(torch.abs(ours - exported)) <= 0.5 + 1e-4
+
+
+def test_colour_jitter_is_seeded_bounded_and_hsv_round_trips():
+    batch = torch.rand(4, 3, 8, 8, generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(hsv_to_rgb(rgb_to_hsv(batch)), batch, atol=1e-5)
+    assert torch.equal(color_jitter(batch, (0, 0, 0, 0), torch.Generator()), batch)
+    amounts = (0.7, 0.7, 0.7, 0.5)
+    first = color_jitter(batch, amounts, torch.Generator().manual_seed(5))
+    again = color_jitter(batch, amounts, torch.Generator().manual_seed(5))
+    assert torch.equal(first, again)
+    assert not torch.allclose(first, batch, atol=1e-2)
+    assert first.min() >= 0
+    assert first.max() <= 1
+
+
+COMMON = ("--variant", "neuroloc", "--set", "model.dropout=0.0", "--set", "color_jitter=[0.3, 0.3, 0.3, 0.1]")
+
+
+@pytest.fixture(scope="module")
+def straight_run(synth_scene: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("straight") / "run"
+    train_cli(synth_scene, out, "--epochs", "3", *COMMON)
+    return out
+
+
+def test_a_short_run_lowers_the_loss_and_stores_stats_grid_and_validation(
+    synth_scene: Path, straight_run: Path
+):
+    names = {p.name for p in straight_run.iterdir()}
+    assert names >= {"config.yaml", "last.pt", "best.pt", "history.csv", "training.png"}
+    with (straight_run / "history.csv").open() as handle:
+        losses = [float(row["loss"]) for row in csv.DictReader(handle)]
+    assert len(losses) == 3
+    assert losses[-1] < 0.8 * losses[0]
+
+    ckpt = load_checkpoint(straight_run / "last.pt")
+    train_set = open_dataset("7scenes", synth_scene, "train")
+    positions = train_set.positions()
+    assert ckpt.pose_stats.mean == pytest.approx(positions.mean(axis=0))
+    assert ckpt.pose_stats.std == pytest.approx(positions.std(axis=0))
+    assert ckpt.grid == GridSpec.from_positions(positions, cells=40).to_dict()
+    assert ckpt.dataset["frames"] == 24
+    assert ckpt.validation["frames"] == 12  # the test split
+    assert len(ckpt.validation["position_rmse_m"]) == 3
+    assert len(ckpt.validation["orientation_rmse_rad"]) == 3
+    assert ckpt.train_state["epoch"] == 3
+    assert yaml.safe_load((straight_run / "config.yaml").read_text())["model"]["feat_dim"] == 64
+
+
+def test_resume_continues_bit_for_bit(synth_scene: Path, straight_run: Path, tmp_path: Path):
+    resumed = tmp_path / "resumed"
+    train_cli(synth_scene, resumed, "--epochs", "2", *COMMON)
+    halfway = load_checkpoint(resumed / "last.pt")
+    train_cli(synth_scene, resumed, "--epochs", "3", "--resume")
+    a, b = load_checkpoint(straight_run / "last.pt"), load_checkpoint(resumed / "last.pt")
+    assert a.train_state["epoch"] == b.train_state["epoch"] == 3
+    assert a.state_dict.keys() == b.state_dict.keys()
+    for name, tensor in a.state_dict.items():
+        assert torch.equal(tensor, b.state_dict[name]), name
+    assert not torch.equal(halfway.state_dict["hebbian.memory"], b.state_dict["hebbian.memory"])
+    for name, tensor in a.train_state["loss"].items():
+        assert torch.equal(tensor, b.train_state["loss"][name]), name
+    assert a.validation == b.validation
+    assert [row["loss"] for row in a.train_state["history"]] == [
+        row["loss"] for row in b.train_state["history"]
+    ]
+
+
+def test_resume_without_a_run_is_one_line_and_exit_2(synth_scene: Path, tmp_path: Path, capsys):
+    args = ["train", "7scenes", str(synth_scene), *TINY, "--epochs", "1", "--out", str(tmp_path), "--resume"]
+    assert main([*args, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "last.pt" in err
