@@ -109,6 +109,16 @@ def compose(p_a: ArrayLike, q_a: ArrayLike, p_b: ArrayLike, q_b: ArrayLike) -> t
     return position, canonical(quat_multiply(q_a, q_b))
 
 
+def quat_to_rotvec(q: ArrayLike) -> Array:
+    """Rotation vectors (..., 3), angle times axis in radians, of unit quaternions (..., 4)."""
+    q = canonical(q)
+    sin_half = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, q[..., :1])
+    # angle / sin(angle / 2) tends to 2 as the angle goes to zero
+    scale = np.divide(angle, sin_half, out=np.full_like(angle, 2.0), where=sin_half > 1e-12)
+    return q[..., 1:] * scale
+
+
 def rotation_error_deg(q_true: ArrayLike, q_pred: ArrayLike) -> Array:
     """Angle 2 acos(|q . q_hat|) between unit quaternions (..., 4), in degrees."""
     dot = np.abs(np.sum(canonical(q_true) * canonical(q_pred), axis=-1))

@@ -319,20 +319,6 @@ def _model_meta(localizer: Any) -> dict[str, Any]:
     }
 
 
-def predict_batch(localizer: Any, batch: Batch, topic: str) -> Any:
-    """The model's Prediction of a batch; a model that cannot take these images says why."""
-    try:
-        return localizer.predict(batch.rgb)
-    except NeuroLocError:
-        raise
-    except RuntimeError as exc:
-        _, height, width, _ = batch.rgb.shape
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise NeuroLocError(
-            f"{localizer.path}: cannot serve the {width}x{height} RGB images of {topic} ({first})"
-        ) from None
-
-
 def bag_eval(
     bag: Path,
     model: Path,
@@ -370,7 +356,7 @@ def bag_eval(
     stream = ImageStream(bag, image_topic, batch_size)
     try:
         for batch in prefetch(stream):
-            pred = predict_batch(localizer, batch, image_topic)
+            pred = localizer.predict(batch.rgb)
             for i, (bag_time, stamp) in enumerate(zip(batch.bag_times_ns, batch.stamps_ns, strict=True)):
                 position, orientation = pred.position[i], pred.orientation_wxyz[i]
                 predictions.add(bag_time, stamp, position, orientation, pred.grid_index[i])

@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
 
 FORMAT = "neuroloc_ros/checkpoint/1"
@@ -94,7 +94,7 @@ def load_checkpoint(path: Path) -> Checkpoint:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        reason = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        reason = first_line(exc)[:120]
         raise NeuroLocError(f"{path}: not a readable checkpoint (corrupt or truncated: {reason})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise NeuroLocError(f"{path}: not a NeuroLoc checkpoint (no {FORMAT!r} format marker)")

@@ -1,6 +1,7 @@
 """The `neuroloc` command line: one entry point, one module per subcommand."""
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -42,11 +43,14 @@ def main(argv: list[str] | None = None) -> int:
     except NeuroLocError as exc:
         print(f"neuroloc: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # e.g. an output folder that cannot be written
+        if exc.errno == errno.EPIPE:  # output piped into e.g. `head`, which stopped reading
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 0
+        print(f"neuroloc: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
-    except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
 
 
 if __name__ == "__main__":

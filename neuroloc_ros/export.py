@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from neuroloc_ros import __version__
-from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.model.config import BACKBONES, VARIANTS, ModelConfig
 
 if TYPE_CHECKING:  # torch is imported where it is used, so `neuroloc --help` and `info` stay quick
@@ -138,9 +138,8 @@ def export_checkpoint(
     try:
         net.load_state_dict(ckpt.state_dict)
     except RuntimeError as exc:
-        first = str(exc).splitlines()[0]
         raise NeuroLocError(
-            f"{source}: weights do not fit a {cfg.variant}/{cfg.backbone} model ({first})"
+            f"{source}: weights do not fit a {cfg.variant}/{cfg.backbone} model ({first_line(exc)})"
         ) from None
     return _export(
         net,

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.export import read_metadata
 
 
@@ -47,8 +47,9 @@ class Localizer:
             self.device = torch.device(device)
             self.module = torch.jit.load(str(self.path), map_location=self.device)
         except (RuntimeError, ValueError) as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise NeuroLocError(f"{self.path}: cannot load the model on {device} ({first})") from None
+            raise NeuroLocError(
+                f"{self.path}: cannot load the model on {device} ({first_line(exc)})"
+            ) from None
         self.module.eval()
 
     def set_online_memory(self, enabled: bool) -> None:
@@ -67,8 +68,14 @@ class Localizer:
         batch = rgb if rgb.ndim == 4 else rgb[None]
         if min(batch.shape[:3]) == 0:
             raise NeuroLocError(f"{self.path.name}: input has an empty dimension, shape {rgb.shape}")
-        with torch.inference_mode():
-            out = self.module(torch.from_numpy(np.ascontiguousarray(batch)).to(self.device))
+        try:
+            with torch.inference_mode():
+                out = self.module(torch.from_numpy(np.ascontiguousarray(batch)).to(self.device))
+        except RuntimeError as exc:
+            _, height, width, _ = batch.shape
+            raise NeuroLocError(
+                f"{self.path}: cannot serve {width}x{height} RGB images ({first_line(exc)})"
+            ) from None
         return Prediction(
             position=out["position"].cpu().numpy().astype(np.float64),
             orientation_wxyz=out["orientation_wxyz"].cpu().numpy().astype(np.float64),

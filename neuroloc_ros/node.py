@@ -36,7 +36,7 @@ from visualization_msgs.msg import Marker
 
 from msg_adapters.image import ImageConversionError, compressed_to_rgb, image_to_rgb
 from msg_adapters.pose import compose, wxyz_to_xyzw, xyzw_to_wxyz
-from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.inference import Localizer
 from neuroloc_ros.model.grid import GridSpec
 from neuroloc_ros.node_params import (
@@ -270,7 +270,11 @@ class NeuroLocNode(LifecycleNode):
                 # torch's intra-op thread count is per calling thread: set it where inference runs.
                 threads = self.settings.num_threads
                 torch.set_num_threads(threads)
-            self._serve(msg)
+            try:
+                self._serve(msg)
+            except Exception as exc:  # a failed frame must never stop the worker
+                self.stats.failed(first_line(exc))
+                self.get_logger().warning(f"frame failed: {exc}", throttle_duration_sec=WARN_THROTTLE_S)
             rate = self.settings.max_rate_hz
             if rate > 0.0:
                 time.sleep(max(0.0, started + 1.0 / rate - time.monotonic()))
@@ -288,12 +292,7 @@ class NeuroLocNode(LifecycleNode):
             return
         with self._model_lock:
             model = self._model
-            try:
-                prediction = model.localizer.predict(rgb)
-            except Exception as exc:  # a failed frame must never stop the node
-                self.stats.failed(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
-                self.get_logger().warning(f"inference failed: {exc}", throttle_duration_sec=WARN_THROTTLE_S)
-                return
+            prediction = model.localizer.predict(rgb)
         self._publish(msg.header.stamp, prediction, model)
         self.stats.served(time.monotonic() - started)
 

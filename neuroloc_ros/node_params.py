@@ -1,6 +1,6 @@
 """The node's parameters: declarations (defaults, descriptions, ranges) and validation, without ROS.
 
-`neuroloc_ros.node` turns `PARAMETERS` into rclpy declarations and `NodeSettings.from_values`
+`neuroloc_ros.node` turns `parameter_specs()` into rclpy declarations and `NodeSettings.from_values`
 into the set-parameters check, so a bad value is rejected with the `ValueError`'s message.
 """
 

@@ -340,13 +340,14 @@ def replay(
     out.mkdir(parents=True, exist_ok=True)
     env = isolated_environment(start_node)
     domain = int(env.get("ROS_DOMAIN_ID", "0"))
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE") if k in env})
-    node = None
-    if start_node:
-        node = NodeProcess(node_command(model, image_topic, compressed, lossless), env, out / "node.log")
-    client = LiveClient(domain, image_topic, compressed)
+    saved_env = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+    os.environ.update({k: env[k] for k in saved_env if k in env})
+    node = client = None
     source = ImageSource(bag, image_topic, max_frames)
     try:
+        if start_node:
+            node = NodeProcess(node_command(model, image_topic, compressed, lossless), env, out / "node.log")
+        client = LiveClient(domain, image_topic, compressed)
         print(f"waiting for neuroloc_node (domain {domain}) to serve {image_topic} ...", file=sys.stderr)
         wait_connected(client, node, START_TIMEOUT_S)
         bar = tqdm(total=total, desc="replay", unit="img", file=sys.stderr, disable=not progress)
@@ -361,8 +362,14 @@ def replay(
         finally:
             bar.close()
     finally:
-        client.close()
+        if client is not None:
+            client.close()
         exit_code = node.stop() if node is not None else None
+        for key, value in saved_env.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
     live = live_statistics(sent, client.received)
     live.update({"rate": rate, "lossless": lossless, "node_started": start_node, "node_exit_code": exit_code})
     live["ros_domain_id"] = domain

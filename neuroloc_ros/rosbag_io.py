@@ -28,7 +28,7 @@ from msg_adapters.image import (
     rgb_to_image,
 )
 from msg_adapters.pose import canonical, wxyz_to_xyzw, xyzw_to_wxyz
-from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.mcap_salvage import CutMcapReader, mcap_file
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -177,11 +177,11 @@ def _open(path: str | Path) -> Iterator[Reader | CutMcapReader]:
     except _BAG_ERRORS as exc:
         reader = _cut_mcap(path)
         if reader is None:
-            raise NeuroLocError(f"{path}: not a readable ROS 2 bag ({_first_line(exc)})") from exc
+            raise NeuroLocError(f"{path}: not a readable ROS 2 bag ({first_line(exc)})") from exc
     try:
         yield reader
     except _BAG_ERRORS as exc:
-        raise NeuroLocError(f"{path}: bag is corrupt or truncated ({_first_line(exc)})") from exc
+        raise NeuroLocError(f"{path}: bag is corrupt or truncated ({first_line(exc)})") from exc
     finally:
         reader.close()
 
@@ -195,11 +195,6 @@ def _cut_mcap(path: Path) -> CutMcapReader | None:
         return CutMcapReader(file)
     except _BAG_ERRORS:
         return None
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
 
 
 def bag_topics(path: str | Path) -> dict[str, str]:

@@ -1,10 +1,9 @@
 import numpy as np
 import pytest
+import torch
 
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.model.grid import GridCells, GridSpec
-
-torch = pytest.importorskip("torch")
 
 
 def test_from_positions_pads_box_and_splits_cells_by_extent():

@@ -60,24 +60,24 @@ def test_network_memory_writes_in_training_or_online_mode_only():
     images = torch.randn(2, 3, 64, 64)
     net.eval()
     first = net(images[:1])["position"]
-    assert net.memory_buffers()[0].abs().sum() == 0
+    assert net.hebbian.memory.abs().sum() == 0
     # Frozen memory: one image's prediction does not depend on what came before or beside it.
     torch.testing.assert_close(net(images)["position"][:1], first)
     net.train()
     net(images)
-    written = net.memory_buffers()[0].clone()
+    written = net.hebbian.memory.clone()
     assert written.abs().sum() > 0
     net.eval()
     net(images)
-    torch.testing.assert_close(net.memory_buffers()[0], written)
+    torch.testing.assert_close(net.hebbian.memory, written)
     net.online_memory = True
     net(images)
-    assert not torch.equal(net.memory_buffers()[0], written)
+    assert not torch.equal(net.hebbian.memory, written)
 
 
 def test_memory_is_saved_with_the_state_dict_and_variants_without_it_have_none():
     cfg = ModelConfig(variant="hebbian", backbone="resnet18", feat_dim=32, input_size=64)
     net = build_model(cfg).train()
     net(torch.randn(2, 3, 64, 64))
-    assert torch.equal(net.state_dict()["hebbian.memory"], net.memory_buffers()[0])
-    assert build_model(ModelConfig(variant="base", backbone="resnet18", feat_dim=32)).memory_buffers() == []
+    assert torch.equal(net.state_dict()["hebbian.memory"], net.hebbian.memory)
+    assert build_model(ModelConfig(variant="base", backbone="resnet18", feat_dim=32)).hebbian is None

@@ -1,9 +1,11 @@
+import hashlib
+
 import numpy as np
 import pytest
 import torch
 
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.inference import Localizer, file_sha256
+from neuroloc_ros.inference import Localizer
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +35,7 @@ def test_single_image_and_batch_both_come_back_batched(localizer):
 def test_attributes(localizer, tiny_model):
     assert localizer.input_size == 64
     assert localizer.metadata["variant"] == "neuroloc"
-    assert localizer.sha256 == file_sha256(tiny_model)
-    assert len(localizer.sha256) == 64
+    assert localizer.sha256 == hashlib.sha256(tiny_model.read_bytes()).hexdigest()
 
 
 def test_online_memory_makes_predictions_depend_on_history(tiny_model):

@@ -57,13 +57,14 @@ def test_errors_thresholds_and_grid_accuracy_match_hand_computed_values():
     assert result["orientation_rmse_rad"] == pytest.approx([0.0, 0.0, rot_z], abs=1e-9)
 
 
-def test_rotation_error_vector_is_expressed_in_the_true_camera_frame():
-    # true: 90 deg about z; predicted: that, then 10 deg about the camera's own x axis
+def test_rotation_error_vector_is_expressed_in_the_world_frame():
+    # true: 90 deg about z; predicted: that, then 10 deg about the camera's own x axis,
+    # which the true rotation turns onto the world's y axis
     true_q = np.array([about_z(90)])
     half = math.radians(10) / 2
     local_x = np.array([math.cos(half), math.sin(half), 0.0, 0.0])
     pred_q = quat_multiply(true_q, local_x)
-    assert rotation_error_vectors(true_q, pred_q)[0] == pytest.approx([math.radians(10), 0, 0], abs=1e-9)
+    assert rotation_error_vectors(true_q, pred_q)[0] == pytest.approx([0, math.radians(10), 0], abs=1e-9)
 
 
 def test_without_grid_indices_the_grid_accuracy_is_none():

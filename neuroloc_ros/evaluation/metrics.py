@@ -19,12 +19,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import ArrayLike
 
-from msg_adapters.pose import canonical, quat_conjugate, quat_multiply, rotation_error_deg
+from msg_adapters.pose import canonical, quat_conjugate, quat_multiply, quat_to_rotvec, rotation_error_deg
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.model.geometry import qlog
 
 # (metres, degrees): a frame counts when both errors are within the pair.
 THRESHOLDS = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
@@ -74,21 +72,6 @@ class FrameResults:
     def __len__(self) -> int:
         return len(self.timestamps_ns)
 
-    def select(self, mask: np.ndarray) -> FrameResults:
-        """The frames where the boolean mask (N,) is true."""
-        grid = self.true_grid_index is not None
-        return FrameResults(
-            self.timestamps_ns[mask],
-            self.sequence[mask],
-            self.true_position[mask],
-            self.true_orientation[mask],
-            self.pred_position[mask],
-            self.pred_orientation[mask],
-            self.true_grid_index[mask] if grid else None,
-            self.pred_grid_index[mask] if grid else None,
-            {k: v[mask] for k, v in self.extra.items()},
-        )
-
 
 def _rows(a: ArrayLike, width: int, name: str, n: int) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
@@ -110,9 +93,13 @@ def translation_errors(true_position: ArrayLike, pred_position: ArrayLike) -> np
 
 
 def rotation_error_vectors(true_orientation: ArrayLike, pred_orientation: ArrayLike) -> np.ndarray:
-    """Rotation vectors (N, 3), radians, of q_true^-1 q_pred (angle * axis)."""
-    delta = quat_multiply(quat_conjugate(canonical(true_orientation)), canonical(pred_orientation))
-    return 2.0 * qlog(torch.from_numpy(canonical(delta))).numpy()
+    """Rotation vectors (N, 3), radians, of q_pred q_true^-1: the error about the world (map) axes.
+
+    World axes, because the node reports the orientation covariance of a pose in the map frame.
+    """
+    return quat_to_rotvec(
+        quat_multiply(canonical(pred_orientation), quat_conjugate(canonical(true_orientation)))
+    )
 
 
 def per_frame_errors(frames: FrameResults) -> tuple[np.ndarray, np.ndarray]:

@@ -51,11 +51,6 @@ class ModelConfig:
         if not self.eta_max > 0.0:
             raise NeuroLocError(f"model config: eta_max {self.eta_max} must be positive")
 
-    @property
-    def head_dim(self) -> int:
-        """Width of one attention head, D / direction_bins (256 for D = 2048)."""
-        return self.feat_dim // self.direction_bins
-
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict."""
         return asdict(self)

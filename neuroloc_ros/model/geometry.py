@@ -9,8 +9,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-_EPS = 1e-8
-
 
 def qlog(q: Tensor) -> Tensor:
     """Unit quaternions (..., 4) wxyz -> log vectors (..., 3); q and -q give the same result."""

@@ -13,7 +13,7 @@ PoseStats, log_quat is qlog of the w-first orientation.
 
 Distributed training: the Hebbian storage M is a buffer that each forward in training mode
 replaces (not modifies) with an updated one. The trainer keeps ranks identical by averaging the
-floating-point buffers (M from `model.memory_buffers()`, and BatchNorm's running statistics) across
+floating-point buffers (the storage M, and BatchNorm's running statistics) across
 ranks after each optimiser step, fetching them anew each time; all ranks start with M at zero.
 DDP's own buffer broadcast would copy rank 0's memory over the others, so DDP is built with
 broadcast_buffers=False.
@@ -59,10 +59,6 @@ class NeuroLocNet(nn.Module):
             x = self.attention(x)
         x = self.dropout(x)
         return {"position": self.position(x), "log_quat": self.log_quat(x), "grid": self.grid(x)}
-
-    def memory_buffers(self) -> list[Tensor]:
-        """The Hebbian storage tensors (empty for variants without one), to average across ranks."""
-        return [] if self.hebbian is None else [self.hebbian.memory]
 
 
 def build_model(cfg: ModelConfig) -> NeuroLocNet:

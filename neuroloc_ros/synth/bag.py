@@ -19,7 +19,6 @@ POSE_TOPIC = "/ground_truth/pose"
 CAMERA_FRAME = "camera_optical_frame"
 MAP_FRAME = "map"
 START_NS = 1_700_000_000 * 1_000_000_000  # a fixed epoch, not the wall clock
-IMAGE_KINDS = ("compressed", "raw")
 
 
 def _image_type(image: str) -> str:
