@@ -309,16 +309,6 @@ class BagEvalResult:
     damage: str | None
 
 
-def _model_meta(localizer: Any) -> dict[str, Any]:
-    return {
-        "model": str(localizer.path),
-        "model_sha256": localizer.sha256,
-        "variant": localizer.metadata.get("variant"),
-        "backbone": localizer.metadata.get("backbone"),
-        "input_size": localizer.input_size,
-    }
-
-
 def bag_eval(
     bag: Path,
     model: Path,
@@ -368,7 +358,7 @@ def bag_eval(
         writer.close()
     damage = stream.damage
     meta = {
-        **_model_meta(localizer),
+        **localizer.report_meta(),
         "bag": str(bag),
         "image_topic": image_topic,
         "image_type": image_type,

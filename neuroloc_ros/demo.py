@@ -11,6 +11,7 @@ import argparse
 from pathlib import Path
 
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.resources import bundled
 
 DEMO_BAG = Path("bags") / "demo"
 IMAGE_TOPIC = "/camera/image_raw"
@@ -19,15 +20,7 @@ GT_TOPIC = "/ground_truth/pose"
 
 def demo_bag_path() -> Path:
     """<share>/neuroloc_ros/bags/demo if installed there, else the source tree's bags/demo."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        installed = Path(get_package_share_directory("neuroloc_ros")) / DEMO_BAG
-        if (installed / "metadata.yaml").is_file():
-            return installed
-    except (ImportError, LookupError, OSError):
-        pass
-    return Path(__file__).resolve().parents[1] / DEMO_BAG
+    return bundled(str(DEMO_BAG))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -33,6 +33,17 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def model_meta(path: Path, metadata: dict[str, Any], sha256: str | None = None) -> dict[str, Any]:
+    """What a report says of the exported model that made it."""
+    return {
+        "model": str(path),
+        "model_sha256": sha256 or file_sha256(Path(path)),
+        "variant": metadata.get("variant"),
+        "backbone": metadata.get("backbone"),
+        "input_size": metadata.get("input_size"),
+    }
+
+
 class Localizer:
     """An exported model loaded with torch.jit.load; predicts under torch.inference_mode."""
 
@@ -51,6 +62,10 @@ class Localizer:
                 f"{self.path}: cannot load the model on {device} ({first_line(exc)})"
             ) from None
         self.module.eval()
+
+    def report_meta(self) -> dict[str, Any]:
+        """`model_meta` of this model."""
+        return model_meta(self.path, self.metadata, self.sha256)
 
     def set_online_memory(self, enabled: bool) -> None:
         """Keep writing the Hebbian storage at inference (a no-op for variants without one)."""

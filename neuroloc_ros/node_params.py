@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
+
+from neuroloc_ros.resources import bundled
 
 DEVICES = ("cpu", "cuda", "auto")
 TRANSPORTS = ("raw", "compressed")
@@ -40,15 +41,7 @@ class ParameterSpec:
 
 def default_model_path() -> str:
     """The bundled demo model: <share>/neuroloc_ros/models/demo.pt, else the repository's models/."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        installed = Path(get_package_share_directory("neuroloc_ros")) / "models" / "demo.pt"
-        if installed.is_file():
-            return str(installed)
-    except (ImportError, LookupError, OSError):
-        pass
-    return str(Path(__file__).resolve().parents[1] / "models" / "demo.pt")
+    return str(bundled("models/demo.pt"))
 
 
 def parameter_specs() -> tuple[ParameterSpec, ...]:

@@ -321,7 +321,7 @@ def replay(
     from tqdm import tqdm
 
     from neuroloc_ros.export import read_metadata
-    from neuroloc_ros.inference import file_sha256
+    from neuroloc_ros.inference import model_meta
     from neuroloc_ros.model.grid import GridSpec
 
     if not rate > 0:
@@ -376,11 +376,7 @@ def replay(
     (out / "live.json").write_text(json.dumps(live, indent=2) + "\n")
     predictions, latency_ms = served_frames(sent, client.received, grid)
     meta = {
-        "model": str(model),
-        "model_sha256": file_sha256(model),
-        "variant": metadata.get("variant"),
-        "backbone": metadata.get("backbone"),
-        "input_size": metadata.get("input_size"),
+        **model_meta(model, metadata),
         "bag": str(bag),
         "image_topic": image_topic,
         "image_type": image_type,

@@ -90,11 +90,7 @@ def evaluate(
         start = stop
     bar.close()
     meta = {
-        "model": str(model),
-        "model_sha256": localizer.sha256,
-        "variant": localizer.metadata.get("variant"),
-        "backbone": localizer.metadata.get("backbone"),
-        "input_size": localizer.input_size,
+        **localizer.report_meta(),
         "dataset": {
             "format": test_set.name,
             "root": str(test_set.root),
