@@ -51,7 +51,7 @@ from neuroloc_ros.node_stats import NodeStats
 
 NODE_NAME = "neuroloc"
 WARN_THROTTLE_S = 5.0
-MARKER_LIFETIME_S = 2.0
+MARKER_LIFETIME = Duration(seconds=2.0).to_msg()
 IMAGE_QOS_PROFILES = {
     "sensor_data": QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
     "reliable": QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE),
@@ -100,6 +100,27 @@ class FrameSlot:
         with self._cond:
             self.closed = True
             self._cond.notify_all()
+
+
+@dataclass(frozen=True)
+class OutputConstants:
+    """What every published frame shares until the settings or the model change."""
+
+    extrinsic_position: np.ndarray
+    extrinsic_wxyz: np.ndarray
+    covariance: list[float]
+    cell_size: tuple[float, float, float]
+
+
+def output_constants(settings: NodeSettings, model: ServingModel) -> OutputConstants:
+    """The extrinsic, covariance matrix and grid cell size for these settings and this model."""
+    ext = np.asarray(settings.camera_to_base, dtype=np.float64)
+    return OutputConstants(
+        extrinsic_position=ext[:3],
+        extrinsic_wxyz=xyzw_to_wxyz(ext[3:]),
+        covariance=np.diag(covariance_diagonal(settings, model.localizer.metadata)).ravel().tolist(),
+        cell_size=tuple(float(v) for v in model.grid.cell_size),
+    )
 
 
 def load_model(settings: NodeSettings) -> ServingModel:
@@ -152,6 +173,7 @@ class NeuroLocNode(LifecycleNode):
         self._worker: threading.Thread | None = None
         self._subscription: Any = None
         self._outputs: dict[str, Any] = {}
+        self._constants: tuple[NodeSettings, ServingModel, OutputConstants] | None = None
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._publish_diagnostics)
 
@@ -298,11 +320,22 @@ class NeuroLocNode(LifecycleNode):
 
     # --- output -------------------------------------------------------------------------------
 
+    def _output_constants(self, model: ServingModel) -> OutputConstants:
+        """OutputConstants, computed again only after a settings change or a model swap."""
+        cached = self._constants
+        if cached is None or cached[0] is not self.settings or cached[1] is not model:
+            cached = (self.settings, model, output_constants(self.settings, model))
+            self._constants = cached
+        return cached[2]
+
     def _publish(self, stamp: Any, prediction: Any, model: ServingModel) -> None:
         s = self.settings
-        ext = np.asarray(s.camera_to_base)
+        const = self._output_constants(model)
         position, quat = compose(
-            prediction.position[0], prediction.orientation_wxyz[0], ext[:3], xyzw_to_wxyz(ext[3:])
+            prediction.position[0],
+            prediction.orientation_wxyz[0],
+            const.extrinsic_position,
+            const.extrinsic_wxyz,
         )
         header = Header(stamp=stamp, frame_id=s.global_frame_id)
         pose = PoseStamped(header=header)
@@ -312,7 +345,7 @@ class NeuroLocNode(LifecycleNode):
         self._outputs["pose"].publish(pose)
         with_cov = PoseWithCovarianceStamped(header=header)
         with_cov.pose.pose = pose.pose
-        with_cov.pose.covariance = np.diag(covariance_diagonal(s, model.localizer.metadata)).ravel()
+        with_cov.pose.covariance = const.covariance
         self._outputs["pose_cov"].publish(with_cov)
         if not s.publish_grid:
             return
@@ -321,9 +354,9 @@ class NeuroLocNode(LifecycleNode):
         cx, cy, cz = (float(v) for v in prediction.grid_center[0])
         marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = cx, cy, cz
         marker.pose.orientation.w = 1.0
-        marker.scale.x, marker.scale.y, marker.scale.z = (float(v) for v in model.grid.cell_size)
+        marker.scale.x, marker.scale.y, marker.scale.z = const.cell_size
         marker.color.r, marker.color.g, marker.color.b, marker.color.a = 0.1, 0.8, 0.3, 0.4
-        marker.lifetime = Duration(seconds=MARKER_LIFETIME_S).to_msg()
+        marker.lifetime = MARKER_LIFETIME
         self._outputs["grid_cell"].publish(marker)
         self._outputs["grid_index"].publish(Int32(data=index))
 
