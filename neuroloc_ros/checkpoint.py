@@ -18,7 +18,9 @@ from torch import Tensor
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
 
-FORMAT = "neuroloc_ros/checkpoint/1"
+FORMAT = "neuroloc_ros/checkpoint/2"
+OLD_FORMAT = "neuroloc_ros/checkpoint/1"
+"""Before the rotation head (log_quat -> rotation) and the well-conditioned Hebbian storage."""
 
 
 @dataclass(frozen=True)
@@ -96,6 +98,8 @@ def load_checkpoint(path: Path) -> Checkpoint:
     except Exception as exc:
         reason = first_line(exc)[:120]
         raise NeuroLocError(f"{path}: not a readable checkpoint (corrupt or truncated: {reason})") from None
+    if isinstance(payload, dict) and payload.get("format") == OLD_FORMAT:
+        payload = _upgrade(path, payload)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise NeuroLocError(f"{path}: not a NeuroLoc checkpoint (no {FORMAT!r} format marker)")
     try:
@@ -114,3 +118,27 @@ def load_checkpoint(path: Path) -> Checkpoint:
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise NeuroLocError(f"{path}: malformed checkpoint ({exc})") from None
+
+
+def _upgrade(path: Path, payload: dict[str, Any]) -> dict[str, Any]:
+    """A format-1 checkpoint as format 2: log-quaternion rotation, the head renamed.
+
+    Format 1's Hebbian storage read unnormalised features through a LayerNorm; its weights mean
+    something else in today's storage, so those variants cannot be upgraded (one line says so).
+    Training state is dropped: such a checkpoint exports and evaluates but does not resume.
+    """
+    config = dict(payload.get("model_config") or {})
+    if config.get("variant", "neuroloc") in ("hebbian", "neuroloc"):
+        raise NeuroLocError(
+            f"{path}: a format-1 {config.get('variant', 'neuroloc')} checkpoint predates the "
+            "well-conditioned Hebbian storage (docs/deviations/hebbian.md); retrain it "
+            "(format-1 posenet and base checkpoints still export)"
+        )
+    config.setdefault("rotation", "logq")
+    state = payload.get("state_dict")
+    if isinstance(state, dict):
+        state = {
+            ("rotation" + k[len("log_quat") :] if k.startswith("log_quat.") else k): v
+            for k, v in state.items()
+        }
+    return {**payload, "format": FORMAT, "model_config": config, "state_dict": state, "train_state": None}

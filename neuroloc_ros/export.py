@@ -63,6 +63,8 @@ def build_exported(
     net.eval()
     if precision == "bf16":
         net = net.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
+        if net.hebbian is not None:
+            net.hebbian.float()  # the storage computes in float32 (neuroloc_ros.model.hebbian)
     return ExportedNeuroLoc(
         net,
         input_size=cfg.input_size,

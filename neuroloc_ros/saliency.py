@@ -27,7 +27,7 @@ def saliency_map(net: object, rgb: np.ndarray, size: int, mean: list[float], std
 
     pixels = torch.from_numpy(rgb).float()[None].requires_grad_(True)
     out = net(preprocess(pixels, size, torch.tensor(mean), torch.tensor(std)))
-    outputs = torch.cat([out["position"][0], out["log_quat"][0]])
+    outputs = torch.cat([out["position"][0], out["rotation"][0]])
     power = torch.zeros(rgb.shape[:2])
     for k in range(len(outputs)):
         (grad,) = torch.autograd.grad(outputs[k], pixels, retain_graph=k + 1 < len(outputs))

@@ -104,3 +104,35 @@ def test_bad_captures(tmp_path: Path) -> None:
         open_dataset("nerfstudio", tmp_path, "test")
     with pytest.raises(NeuroLocError, match="--holdout must be at least 2"):
         open_dataset("nerfstudio", tmp_path, holdout=1)
+
+
+def write_partial_capture(root: Path, listed: int, present: set[int]) -> None:
+    frames = [
+        {"file_path": f"images/frame_{i:05d}.png", "transform_matrix": gl_pose(0.1 * i, [i, 0.0, 0.0])}
+        for i in range(listed)
+    ]
+    write_capture(root, frames, fl_x=50.0, cx=16.0, cy=12.0, w=32, h=24)
+    (root / "images").mkdir()
+    for i in present:
+        cv2.imwrite(str(root / "images" / f"frame_{i:05d}.png"), np.full((24, 32, 3), 7 * i, np.uint8))
+
+
+def test_a_partial_capture_skips_absent_images_with_one_counting_warning(tmp_path: Path, caplog) -> None:
+    write_partial_capture(tmp_path, 10, present={0, 1, 2, 4, 5, 8})
+    with caplog.at_level("WARNING"):
+        train = open_dataset("nerfstudio", tmp_path, "train", holdout=4)
+    # listed train frames 1 2 3 5 6 7 9 (test: 0 4 8); of them 3 6 7 9 have no image
+    assert [f.image.name for f in train.frames] == ["frame_00001.png", "frame_00002.png", "frame_00005.png"]
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1
+    assert "skipped 4 of 7 train frames" in warnings[0]
+    assert train.load_image(2)[0, 0, 0] == 35  # the frames kept are the ones whose files exist
+    test = open_dataset("nerfstudio", tmp_path, "test", holdout=4)
+    assert [f.image.name for f in test.frames] == ["frame_00000.png", "frame_00004.png", "frame_00008.png"]
+
+
+def test_strict_refuses_a_partial_capture_in_one_line(tmp_path: Path) -> None:
+    write_partial_capture(tmp_path, 6, present={1, 2})
+    with pytest.raises(NeuroLocError, match=r"transforms\.json: 2 train frames have no image file"):
+        open_dataset("nerfstudio", tmp_path, "train", holdout=3, strict=True)
+    open_dataset("nerfstudio", tmp_path, "train", holdout=3)  # the default skips them

@@ -15,8 +15,8 @@ from neuroloc_ros.cli import main
 from neuroloc_ros.export import export_checkpoint, read_metadata
 from neuroloc_ros.inference import Localizer
 from neuroloc_ros.model import GridSpec, ModelConfig, build_model
-from neuroloc_ros.model.geometry import qexp
 from neuroloc_ros.model.preprocess import preprocess
+from neuroloc_ros.model.rotation import rotation_to_quat
 
 NEUROLOC = str(Path(sys.executable).parent / "neuroloc")
 CFG = ModelConfig(variant="neuroloc", backbone="resnet18", feat_dim=32, input_size=64)
@@ -67,7 +67,9 @@ def test_exported_outputs_equal_the_eager_model(trained):
     position = out["position"].double().numpy() * STATS.std + STATS.mean
     grid_m = out["grid"].double().numpy() * STATS.std + STATS.mean
     np.testing.assert_allclose(pred.position, position, atol=1e-4)
-    np.testing.assert_allclose(pred.orientation_wxyz, qexp(out["log_quat"]).numpy(), atol=1e-4)
+    np.testing.assert_allclose(
+        pred.orientation_wxyz, rotation_to_quat(out["rotation"], net.rotation_kind).numpy(), atol=1e-4
+    )
     np.testing.assert_array_equal(pred.grid_index, GRID.index(grid_m))
     np.testing.assert_allclose(pred.grid_center, GRID.center(GRID.index(grid_m)), atol=1e-4)
 

@@ -5,7 +5,15 @@ import pytest
 import torch
 
 from msg_adapters.pose import canonical, rotation_error_deg
-from neuroloc_ros.model.geometry import qexp, qlog
+from neuroloc_ros.model.geometry import (
+    matrix_to_quat,
+    qexp,
+    qlog,
+    quat_to_matrix,
+    r6d_from_quat,
+    r6d_normalize,
+    r6d_to_quat,
+)
 
 
 def random_quats(n: int, seed: int = 0) -> torch.Tensor:
@@ -60,3 +68,26 @@ def test_scriptable(fn):
     scripted = torch.jit.script(fn)
     x = random_quats(4) if fn is qlog else torch.randn(4, 3, dtype=torch.float64)
     torch.testing.assert_close(scripted(x), fn(x))
+
+
+def test_matrix_to_quat_inverts_quat_to_matrix_everywhere_including_w_near_zero():
+    q = random_quats(500)
+    q[:5, 0] = 0.0  # half turns: w = 0 exactly
+    q = q / q.norm(dim=1, keepdim=True)
+    back = matrix_to_quat(quat_to_matrix(q))
+    canon = torch.where(q[:, :1] < 0, -q, q)
+    assert (back[:, 0] >= 0).all()
+    # equal up to sign (at w = 0 both q and -q have w >= 0)
+    err = torch.minimum((back - canon).norm(dim=1), (back + canon).norm(dim=1))
+    assert err.max() < 1e-9
+
+
+def test_r6d_round_trips_and_is_continuous_over_a_full_turn_while_logq_jumps():
+    yaw = torch.linspace(0, 2 * math.pi, 721, dtype=torch.float64)
+    q = torch.stack([torch.cos(yaw / 2), torch.zeros_like(yaw), torch.zeros_like(yaw), torch.sin(yaw / 2)], 1)
+    r6d = r6d_from_quat(q)
+    back = r6d_to_quat(r6d_normalize(r6d * 3.0))  # any scale: the head's raw output is normalised
+    assert torch.minimum((back - q).norm(dim=1), (back + q).norm(dim=1)).max() < 1e-9
+    assert (r6d[1:] - r6d[:-1]).norm(dim=1).max() < 0.02  # 0.5 degree steps, no jump
+    log = qlog(q)
+    assert (log[1:] - log[:-1]).norm(dim=1).max() > 3.0  # the w >= 0 fold flips log q at the half turn

@@ -13,8 +13,8 @@ def test_from_positions_pads_box_and_splits_cells_by_extent():
     np.testing.assert_allclose(spec.lower, [-pad, -pad, -pad])
     np.testing.assert_allclose(spec.upper, [8 + pad, 4 + pad, 1 + pad])
     nx, ny, nz = spec.shape
-    assert nx > ny > nz >= 1
-    assert 25 <= spec.num_cells <= 60
+    assert nx > ny >= nz >= 1
+    assert spec.num_cells == 40  # the paper's count, exactly
 
 
 def test_flat_trajectory_gets_one_cell_in_height_and_the_rest_in_plane():

@@ -1,9 +1,11 @@
 import copy
 
+import pytest
 import torch
+from torch import nn
 
 from neuroloc_ros.model import ModelConfig, build_model
-from neuroloc_ros.model.hebbian import HebbianStorage, materialised_forward
+from neuroloc_ros.model.hebbian import HebbianStorage, materialised_forward, unit_keys
 
 D, B = 24, 5
 
@@ -14,6 +16,7 @@ def make_pair(seed: int = 0) -> tuple[HebbianStorage, HebbianStorage]:
     with torch.no_grad():
         module.eta_raw.fill_(0.3)
         module.memory = torch.randn(D, D, dtype=torch.float64) * 0.1  # a non-zero history
+        module.proj.weight.mul_(10.0)  # make the read visible in the output
     return module, copy.deepcopy(module)
 
 
@@ -36,14 +39,48 @@ def test_efficient_read_and_write_equal_the_materialised_reference_in_float64():
     assert not efficient.memory.requires_grad
 
 
-def test_write_matches_the_papers_update_rule_by_hand():
+def test_write_matches_the_papers_update_rule_on_unit_features_by_hand():
     module, _ = make_pair(1)
     before = module.memory.clone()
-    f = torch.rand(B, D, dtype=torch.float64)
+    f = torch.rand(B, D, dtype=torch.float64) * 50.0  # the scale of the features does not matter
     module(f, write=True)
     eta = module.eta().item()
-    expected = before + eta * torch.stack([torch.outer(k, k) - k[:, None] * before for k in f]).mean(0)
+    keys = [row / row.norm() for row in f]
+    expected = before + eta * torch.stack([torch.outer(k, k) - k[:, None] * before for k in keys]).mean(0)
     torch.testing.assert_close(module.memory, expected, rtol=0, atol=1e-12)
+
+
+def test_unit_keys_are_unit_for_any_finite_scale_and_zero_stays_zero():
+    f = torch.tensor([[1e30, 2e30, 0.0], [1e-30, 0.0, 0.0], [0.0, 0.0, 0.0], [3.0, 4.0, 0.0]])
+    k = unit_keys(f)
+    torch.testing.assert_close(k.norm(dim=1), torch.tensor([1.0, 1.0, 0.0, 1.0]))
+    torch.testing.assert_close(k[3], torch.tensor([0.6, 0.8, 0.0]))
+    assert torch.isfinite(k).all()
+
+
+ADVERSARIAL = {
+    "huge": lambda g, n: torch.rand(n, D, generator=g) * 3e38,
+    "constant": lambda g, n: torch.full((n, D), 7.0),
+    "sparse": lambda g, n: nn.functional.one_hot(torch.randint(0, D, (n,), generator=g), D).float() * 1e6,
+    "zero": lambda g, n: torch.zeros(n, D),
+    "signed": lambda g, n: torch.randn(n, D, generator=g) * 1e3,  # not ReLU features: the decay uses |k|
+}
+
+
+@pytest.mark.parametrize("kind", sorted(ADVERSARIAL))
+def test_memory_stays_finite_and_bounded_over_10000_adversarial_writes_for_every_eta(kind):
+    g = torch.Generator().manual_seed(0)
+    # eta = eta_max * sigmoid(raw): from ~0 to the top of the allowed range (0, 1]
+    for eta_max, raw in ((1e-4, -20.0), (0.1, 0.0), (1.0, 0.0), (1.0, 30.0)):
+        module = HebbianStorage(D, eta_max=eta_max)
+        module.eta_raw.data.fill_(raw)
+        with torch.inference_mode():
+            for _ in range(10_000 // 500):
+                for f in ADVERSARIAL[kind](g, 500).split(1):
+                    module(f, write=True)
+                rows = module.memory.norm(dim=1)
+                assert torch.isfinite(module.memory).all(), (kind, eta_max, raw)
+                assert rows.max().item() <= 1.0 + 1e-4, (kind, eta_max, raw, rows.max().item())
 
 
 def test_eta_stays_inside_its_bound():

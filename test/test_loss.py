@@ -15,12 +15,12 @@ def test_initial_weights_are_the_papers():
 def test_loss_against_hand_computation():
     pred = {
         "position": torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]]),
-        "log_quat": torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]]),
+        "rotation": torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]]),
         "grid": torch.tensor([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]),
     }
     target = {
         "position": torch.tensor([[1.5, 2.0, 2.0], [0.0, -3.0, 0.0]]),
-        "log_quat": torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.3]]),
+        "rotation": torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.3]]),
         "grid": torch.tensor([[1.0, 1.0, 1.0], [2.0, 2.0, 2.6]]),
     }
     loss = NeuroLocLoss(alpha=0.5, beta=-3.0, gamma=1.0)
@@ -29,7 +29,7 @@ def test_loss_against_hand_computation():
     l_rot = (0.1 + 0.2 + 0.3) / 6
     l_grid = 0.6 / 6
     assert terms["position"].item() == pytest.approx(l_pos)
-    assert terms["log_quat"].item() == pytest.approx(l_rot)
+    assert terms["rotation"].item() == pytest.approx(l_rot)
     assert terms["grid"].item() == pytest.approx(l_grid)
     expected = l_pos * math.exp(-0.5) + 0.5 + l_rot * math.exp(3.0) - 3.0 + l_grid * math.exp(-1.0) + 1.0
     assert total.item() == pytest.approx(expected, rel=1e-6)
@@ -37,7 +37,7 @@ def test_loss_against_hand_computation():
 
 def test_weights_learn_towards_the_error_scale():
     loss = NeuroLocLoss()
-    pred = {k: torch.zeros(4, 3) for k in ("position", "log_quat", "grid")}
+    pred = {k: torch.zeros(4, 3) for k in ("position", "rotation", "grid")}
     target = {k: torch.full((4, 3), 0.5) for k in pred}
     total, _ = loss(pred, target)
     total.backward()

@@ -36,9 +36,10 @@ def tiny(variant: str = "neuroloc", backbone: str = "resnet18", feat_dim: int = 
 def check_outputs(cfg: ModelConfig, batch: int) -> None:
     net = build_model(cfg)
     out = net(torch.randn(batch, 3, 64, 64))
-    assert set(out) == {"position", "log_quat", "grid"}
-    for value in out.values():
-        assert value.shape == (batch, 3)
+    assert set(out) == {"position", "rotation", "grid"}
+    widths = {"position": 3, "rotation": 6 if cfg.rotation == "r6d" else 3, "grid": 3}
+    for key, value in out.items():
+        assert value.shape == (batch, widths[key])
         assert torch.isfinite(value).all()
 
 

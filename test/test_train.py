@@ -1,6 +1,7 @@
 """`neuroloc train`: paper defaults, YAML and overrides, transforms, a short run, resume bit for bit."""
 
 import csv
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.model.grid import GridSpec
 from neuroloc_ros.model.preprocess import resize_center_crop
 from neuroloc_ros.training.config import TrainConfig, load_config
+from neuroloc_ros.training.precision import check_precision, cpu_has_bf16
 from neuroloc_ros.training.transforms import (
     center_crop,
     color_jitter,
@@ -40,8 +42,15 @@ def train_cli(scene: Path, out: Path, *extra: str) -> None:
     assert main([*args, "--set", "num_workers=0", *extra]) == 0
 
 
-def test_defaults_are_the_papers():
+def test_defaults_are_the_papers_but_for_the_documented_deviations():
     cfg = TrainConfig()
+    # docs/deviations: selection on a held-out tail, the continuous rotation target
+    assert (cfg.validation, cfg.model.rotation, cfg.precision, cfg.schedule) == (
+        "tail:0.1",
+        "r6d",
+        "fp32",
+        "constant",
+    )
     assert (cfg.lr, cfg.batch_size, cfg.weight_decay, cfg.model.dropout) == (3e-5, 128, 5e-3, 0.5)
     assert (cfg.loss_alpha, cfg.loss_beta, cfg.loss_gamma, cfg.grid_cells) == (0.0, -3.0, 0.0, 40)
     assert (cfg.model.backbone, cfg.model.feat_dim, cfg.model.input_size) == ("resnet34", 2048, 256)
@@ -118,12 +127,15 @@ def test_a_short_run_lowers_the_loss_and_stores_stats_grid_and_validation(
 
     ckpt = load_checkpoint(straight_run / "last.pt")
     train_set = open_dataset("7scenes", synth_scene, "train")
-    positions = train_set.positions()
+    # the default validation, tail:0.1, holds out the last ceil(0.1 * 12) = 2 frames of each sequence
+    kept = [i for i, f in enumerate(train_set.frames) if int(f.image.name[6:12]) < 10]
+    positions = train_set.positions()[kept]
     assert ckpt.pose_stats.mean == pytest.approx(positions.mean(axis=0))
     assert ckpt.pose_stats.std == pytest.approx(positions.std(axis=0))
     assert ckpt.grid == GridSpec.from_positions(positions, cells=40).to_dict()
-    assert ckpt.dataset["frames"] == 24
-    assert ckpt.validation["frames"] == 12  # the test split
+    assert ckpt.dataset["frames"] == 20
+    assert ckpt.dataset["validation"] == "tail:0.1"
+    assert ckpt.validation["frames"] == 4  # never the test split unless asked
     assert len(ckpt.validation["position_rmse_m"]) == 3
     assert len(ckpt.validation["orientation_rmse_rad"]) == 3
     assert ckpt.train_state["epoch"] == 3
@@ -155,3 +167,81 @@ def test_resume_without_a_run_is_one_line_and_exit_2(synth_scene: Path, tmp_path
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "last.pt" in err
+
+
+def test_the_paper_config_sets_every_paper_value():
+    cfg = load_config(Path(__file__).parents[1] / "config" / "paper.yaml", {})
+    assert (cfg.lr, cfg.batch_size, cfg.weight_decay, cfg.model.dropout, cfg.epochs) == (
+        3e-5,
+        128,
+        5e-3,
+        0.5,
+        1200,
+    )
+    assert (cfg.model.rotation, cfg.schedule, cfg.grid_cells, cfg.model.backbone) == (
+        "logq",
+        "constant",
+        40,
+        "resnet34",
+    )
+    assert (cfg.position_scale, cfg.train_crop) == ("axis", "random")
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "allowed"),
+    [
+        ("model.rotation", "euler", "logq, r6d"),
+        ("schedule", "step", "constant, cosine"),
+        ("precision", "fp16", "fp32, bf16"),
+        ("train_crop", "left", "random, center"),
+    ],
+)
+def test_unknown_choices_are_refused_with_the_allowed_values(key, value, allowed):
+    with pytest.raises(NeuroLocError, match=f"{value!r} is not one of {allowed}"):
+        load_config(None, {key: value})
+
+
+def test_bf16_on_a_cpu_without_it_names_fp32(tmp_path: Path):
+    plain = tmp_path / "cpuinfo"
+    plain.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f\n")
+    assert not cpu_has_bf16(plain)
+    with pytest.raises(NeuroLocError, match=r"precision bf16 needs a CPU with .*; use precision fp32$"):
+        check_precision("bf16", torch.device("cpu"), cpuinfo=plain)
+    check_precision("fp32", torch.device("cpu"), cpuinfo=plain)
+    amx = tmp_path / "amx"
+    amx.write_text("flags\t\t: fpu avx512f avx512_bf16 amx_bf16\n")
+    assert cpu_has_bf16(amx)
+
+
+def test_warm_up_then_cosine_decay_is_a_function_of_the_step():
+    from neuroloc_ros.training.schedule import learning_rate
+
+    rates = [learning_rate(1.0, "cosine", step, 100, 10) for step in range(100)]
+    assert rates[0] == pytest.approx(0.1)
+    assert rates[9] == pytest.approx(1.0)
+    assert rates[10] == pytest.approx(1.0)
+    assert rates[55] == pytest.approx(0.5)
+    assert all(a >= b for a, b in itertools.pairwise(rates))
+    assert rates[-1] < 0.001
+    assert [learning_rate(1.0, "constant", step, 100, 0) for step in (0, 50, 99)] == [1.0, 1.0, 1.0]
+
+
+@pytest.mark.skipif(
+    not cpu_has_bf16(),
+    reason="this CPU has no native bfloat16",
+)
+def test_bf16_training_resumes_bit_for_bit_with_a_cosine_schedule(synth_scene: Path, tmp_path: Path):
+    extra = ("--precision", "bf16", "--schedule", "cosine", "--set", "warmup_epochs=1", *COMMON)
+    train_cli(synth_scene, tmp_path / "straight", "--epochs", "3", *extra)
+    train_cli(synth_scene, tmp_path / "resumed", "--epochs", "2", *extra)
+    train_cli(synth_scene, tmp_path / "resumed", "--epochs", "3", "--resume")
+    a, b = (
+        load_checkpoint(tmp_path / "straight" / "last.pt"),
+        load_checkpoint(tmp_path / "resumed" / "last.pt"),
+    )
+    for name, tensor in a.state_dict.items():
+        assert torch.equal(tensor, b.state_dict[name]), name
+    history = a.train_state["history"]
+    assert history[0]["lr"] < history[1]["lr"] or history[1]["lr"] > history[2]["lr"]
+    assert [row["lr"] for row in history] == [row["lr"] for row in b.train_state["history"]]
+    assert all(np.isfinite(row["loss"]) for row in history)

@@ -15,7 +15,7 @@ FORMATS: dict[str, tuple[str, tuple[str, ...]]] = {
     "7scenes": ("neuroloc_ros.data.sevenscenes:load", ()),
     "cambridge": ("neuroloc_ros.data.cambridge:load", ()),
     "robotcar": ("neuroloc_ros.data.robotcar:load", ("robotcar_poses",)),
-    "nerfstudio": ("neuroloc_ros.data.nerfstudio:load", ("holdout",)),
+    "nerfstudio": ("neuroloc_ros.data.nerfstudio:load", ("holdout", "strict")),
     "bag": ("neuroloc_ros.data.bag:load", ("image_topic", "gt_topic", "max_gap_ms", "holdout")),
 }
 SPLITS = ("train", "test")
@@ -74,6 +74,12 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=50.0,
         help="bag: largest time from an image to the ground truth on either side (%(default)s ms)",
+    )
+    group.add_argument(
+        "--strict",
+        action="store_true",
+        default=None,
+        help="nerfstudio: a frame whose image file is absent is an error (default: skipped, counted, warned)",
     )
     group.add_argument(
         "--robotcar-poses",

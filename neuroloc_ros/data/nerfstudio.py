@@ -6,9 +6,15 @@ z backward); multiplying its rotation by diag(1, -1, -1) gives the OpenCV/ROS op
 `fl_y`, `cx`, `cy` (or instant-ngp's `camera_angle_x`) are read per frame, falling back to the
 file's global values. Captures have no split: frames sorted by `file_path`, every `holdout`-th
 (0, N, 2N, ...) is the test split. Timestamps are the sorted index at a nominal 30 Hz.
+
+Public captures often ship a subset of the images their JSON lists: frames whose image file is
+absent are skipped with one warning that counts them (the split is made over all listed frames,
+so the test frames do not shift); `strict` makes an absent image an error. A capture with none of
+its images (poses only, before the download) lists every frame, so `data info` still works.
 """
 
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -21,6 +27,7 @@ from neuroloc_ros.errors import NeuroLocError
 OPENGL_TO_OPTICAL = np.diag([1.0, -1.0, -1.0])
 """Right-multiplying a camera-to-world rotation with OpenGL camera axes gives optical axes."""
 DEFAULT_HOLDOUT = 8
+log = logging.getLogger(__name__)
 
 
 def opengl_to_optical(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -57,7 +64,7 @@ def _image_path(base: Path, file_path: str) -> Path:
     return path
 
 
-def load(root: Path, split: str, *, holdout: int = DEFAULT_HOLDOUT) -> PoseDataset:
+def load(root: Path, split: str, *, holdout: int = DEFAULT_HOLDOUT, strict: bool = False) -> PoseDataset:
     """Frames of `root/transforms.json` (or `root` itself when it is the JSON file)."""
     json_file = root if root.suffix == ".json" else root / "transforms.json"
     if holdout < 2:
@@ -83,10 +90,30 @@ def load(root: Path, split: str, *, holdout: int = DEFAULT_HOLDOUT) -> PoseDatas
             raise NeuroLocError(f"{json_file}: frame {number} ({file_path}) has no finite 4x4 transform")
         parsed.append((file_path, matrix, _intrinsics(entry, content)))
     parsed.sort(key=lambda item: item[0])
+    listed = [
+        (index, *item) for index, item in enumerate(parsed) if (index % holdout == 0) == (split == "test")
+    ]
+    images = [_image_path(json_file.parent, file_path) for _, file_path, _, _ in listed]
+    present = [image.is_file() for image in images]
+    absent = [item[1] for item, here in zip(listed, present, strict=True) if not here]
+    if absent and strict:
+        raise NeuroLocError(
+            f"{json_file}: {len(absent)} {split} frames have no image file (first: {absent[0]})"
+        )
+    if absent and any(present):
+        log.warning(
+            "%s: skipped %d of %d %s frames whose image file is absent (first: %s); --strict refuses them",
+            json_file,
+            len(absent),
+            len(listed),
+            split,
+            absent[0],
+        )
+    keep_all = not any(present)  # poses only (images not downloaded yet): list every frame
     sequence = json_file.parent.name
     frames: list[Frame] = []
-    for index, (file_path, matrix, intrinsics) in enumerate(parsed):
-        if (index % holdout == 0) != (split == "test"):
+    for (index, file_path, matrix, intrinsics), image, here in zip(listed, images, present, strict=True):
+        if not (here or keep_all):
             continue
         optical = opengl_to_optical(matrix)
         frames.append(
@@ -95,7 +122,7 @@ def load(root: Path, split: str, *, holdout: int = DEFAULT_HOLDOUT) -> PoseDatas
                 rotation_to_quat(optical[:3, :3], f"{json_file}: frame {file_path}"),
                 sequence,
                 index * NOMINAL_FRAME_NS,
-                _image_path(json_file.parent, file_path),
+                image,
                 intrinsics=intrinsics,
             )
         )

@@ -1,8 +1,9 @@
-"""`neuroloc eval MODEL DATASET_ARGS [--split S] [--out DIR] [--baselines]`."""
+"""`neuroloc eval MODEL DATASET_ARGS [--split S] [--out DIR] [--baselines]` and `neuroloc stability`."""
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from neuroloc_ros.data import add_dataset_arguments
@@ -29,6 +30,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--device", default="cpu", help="torch device (%(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=_cmd_eval)
+    stability = subparsers.add_parser(
+        "stability",
+        help="how far one storage write and online memory move a model's poses",
+        description="Write one batch of training frames into the Hebbian storage and measure how far "
+        "the test poses move; then serve test frames with online memory on and compare the errors.",
+    )
+    stability.add_argument("model", type=Path, metavar="MODEL", help="exported model file")
+    add_dataset_arguments(stability)
+    stability.add_argument(
+        "--batch", type=int, default=16, metavar="B", help="frames in the write (%(default)s)"
+    )
+    stability.add_argument("--frames", type=int, default=200, metavar="N", help="online frames (%(default)s)")
+    stability.set_defaults(func=_cmd_stability)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -59,4 +73,22 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         meta=result.meta,
     )
     print(f"report: {args.out}/report.json, per_frame.csv, pred.tum, gt.tum, report.png")
+    return 0
+
+
+def _cmd_stability(args: argparse.Namespace) -> int:
+    from neuroloc_ros.data import dataset_from_args
+    from neuroloc_ros.errors import NeuroLocError
+    from neuroloc_ros.evaluation.stability import stability_report
+
+    if args.batch < 1 or args.frames < 1:
+        raise NeuroLocError("stability: --batch and --frames must be at least 1")
+    report = stability_report(
+        args.model,
+        dataset_from_args(args, "train"),
+        dataset_from_args(args, "test"),
+        batch=args.batch,
+        frames=args.frames,
+    )
+    print(json.dumps(report, indent=2))
     return 0

@@ -10,7 +10,9 @@ numbers the paper reports:
   5 m/10 deg (both conditions), the grid accuracy (share of frames whose predicted cell is the
   true one; None without grid indices);
 - per-axis RMS of the position error (m) and of the rotation error vector (rad), the rotation
-  vector of q_true^-1 q_pred (angle times axis, in the true camera frame).
+  vector of q_true^-1 q_pred (angle times axis, in the true camera frame);
+- `near_fold`: rotation errors of the frames whose true |w| < 0.1 (a half turn from the world
+  axes, where the paper's w >= 0 log-quaternion target flips) against those with |w| >= 0.3.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from numpy.typing import ArrayLike
 from msg_adapters.pose import canonical, quat_conjugate, quat_multiply, quat_to_rotvec, rotation_error_deg
 from neuroloc_ros.errors import NeuroLocError
 
+NEAR_FOLD_W = 0.1
+FAR_FOLD_W = 0.3
 # (metres, degrees): a frame counts when both errors are within the pair.
 THRESHOLDS = ((0.05, 5.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 
@@ -140,4 +144,22 @@ def summarize(frames: FrameResults) -> dict[str, Any]:
     rot_vec = rotation_error_vectors(frames.true_orientation, frames.pred_orientation)
     summary["position_rmse_m"] = np.sqrt(np.mean(axis_err**2, axis=0)).tolist()
     summary["orientation_rmse_rad"] = np.sqrt(np.mean(rot_vec**2, axis=0)).tolist()
+    summary["near_fold"] = near_fold(frames.true_orientation, rotation_err)
     return summary
+
+
+def near_fold(true_orientation: np.ndarray, rotation_err: np.ndarray) -> dict[str, Any]:
+    """Rotation errors (deg) of frames with true |w| < 0.1 against those with |w| >= 0.3.
+
+    `mean_ratio` and `median_ratio` (near / far) are None when either group is empty.
+    """
+    w = np.abs(true_orientation[:, 0])
+    near, far = rotation_err[w < NEAR_FOLD_W], rotation_err[w >= FAR_FOLD_W]
+    out: dict[str, Any] = {"near_frames": len(near), "far_frames": len(far)}
+    for name, group in (("near", near), ("far", far)):
+        out[f"{name}_mean_rotation_deg"] = float(np.mean(group)) if len(group) else None
+        out[f"{name}_median_rotation_deg"] = float(np.median(group)) if len(group) else None
+    both = len(near) and len(far)
+    out["mean_ratio"] = float(np.mean(near) / max(np.mean(far), 1e-9)) if both else None
+    out["median_ratio"] = float(np.median(near) / max(np.median(far), 1e-9)) if both else None
+    return out

@@ -9,6 +9,7 @@ from neuroloc_ros.errors import NeuroLocError
 
 VARIANTS = ("posenet", "base", "hebbian", "neuroloc")
 BACKBONES = ("resnet18", "resnet34", "resnet50")
+ROTATIONS = ("logq", "r6d")
 
 
 @dataclass(frozen=True)
@@ -18,7 +19,10 @@ class ModelConfig:
     variant: `posenet` (encoder + heads), `base` (+ single-head attention, NeuroLoc-Base),
     `hebbian` (base + Hebbian storage), `neuroloc` (Hebbian + multi-head direction attention).
     feat_dim (D) must be divisible by `direction_bins` (the attention width is D / direction_bins).
-    eta_max bounds the Hebbian attenuation: eta = eta_max * sigmoid(raw), so 0 < eta < eta_max.
+    eta_max bounds the Hebbian attenuation: eta = eta_max * sigmoid(raw), so 0 < eta < eta_max <= 1
+    (the storage stays bounded for every eta up to 1, docs/deviations/hebbian.md).
+    rotation: the rotation target, `r6d` (continuous 6-D, the default) or `logq` (the paper's
+    log-quaternion), docs/deviations/rotation.md.
     """
 
     variant: str = "neuroloc"
@@ -29,6 +33,7 @@ class ModelConfig:
     heads: int = 2
     direction_bins: int = 8
     eta_max: float = 0.1
+    rotation: str = "r6d"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -48,8 +53,12 @@ class ModelConfig:
             raise NeuroLocError(f"model config: dropout {self.dropout} is not in [0, 1)")
         if self.heads < 1:
             raise NeuroLocError(f"model config: heads {self.heads} must be at least 1")
-        if not self.eta_max > 0.0:
-            raise NeuroLocError(f"model config: eta_max {self.eta_max} must be positive")
+        if not 0.0 < self.eta_max <= 1.0:
+            raise NeuroLocError(f"model config: eta_max {self.eta_max} must be in (0, 1]")
+        if self.rotation not in ROTATIONS:
+            raise NeuroLocError(
+                f"model config: rotation {self.rotation!r} is not one of {', '.join(ROTATIONS)}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict."""

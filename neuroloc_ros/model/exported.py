@@ -15,10 +15,10 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from neuroloc_ros.model.geometry import qexp
 from neuroloc_ros.model.grid import GridCells, GridSpec
 from neuroloc_ros.model.network import NeuroLocNet
 from neuroloc_ros.model.preprocess import preprocess
+from neuroloc_ros.model.rotation import rotation_to_quat
 
 
 class ExportedNeuroLoc(nn.Module):
@@ -60,7 +60,7 @@ class ExportedNeuroLoc(nn.Module):
         grid_index, grid_center = self.grid(out["grid"].double() * self.pose_std + self.pose_mean)
         result = {
             "position": position,
-            "orientation_wxyz": qexp(out["log_quat"].float()),
+            "orientation_wxyz": rotation_to_quat(out["rotation"].float(), self.net.rotation_kind),
             "grid_center": grid_center,
             "grid_index": grid_index,
         }

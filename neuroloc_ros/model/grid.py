@@ -50,9 +50,8 @@ class GridSpec:
         The box is padded on every side by margin * its largest extent (at least 5 cm, so a flat
         trajectory still gets a box).
 
-        Unless `shape` is given, each axis gets round(width * s) cells (at least 1) with s chosen so
-        that the product over the axes wide enough for a cell is `cells`; rounding makes the total
-        near, not exactly, `cells` (paper: 40).
+        Unless `shape` is given, the box is split into exactly `cells` cells (paper: 40), the
+        factorisation whose cells are closest to cubes (`split_cells`).
         """
         p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         if len(p) == 0 or not np.isfinite(p).all():
@@ -110,18 +109,28 @@ class GridSpec:
 
 
 def split_cells(widths: np.ndarray, cells: int) -> tuple[int, int, int]:
-    """Cells per axis in proportion to `widths`; axes too thin for one cell get exactly one."""
-    widths = np.asarray(widths, dtype=np.float64)
-    active = list(range(3))
-    scale = 1.0
-    while active:
-        scale = (cells / float(np.prod(widths[active]))) ** (1.0 / len(active))
-        thin = [a for a in active if widths[a] * scale < 1.0]
-        if not thin:
-            break
-        active = [a for a in active if a not in thin]
-    counts = [max(1, round(widths[a] * scale)) if a in active else 1 for a in range(3)]
-    return counts[0], counts[1], counts[2]
+    """Exactly `cells` cells (nx * ny * nz == cells), the split whose cells are closest to cubes.
+
+    Every factorisation of `cells` into three counts is scored by the spread of the logarithms of
+    its cell edges (widths / counts); the most even one wins (ties: the first in x-major order).
+    A thin axis thus gets one cell. A count with few factors (a prime, say) can only be split
+    unevenly: then the cells are as close to cubes as that count allows.
+    """
+    widths = np.maximum(np.asarray(widths, dtype=np.float64), 1e-9)
+    best: tuple[float, tuple[int, int, int]] | None = None
+    for nx in range(1, cells + 1):
+        if cells % nx:
+            continue
+        for ny in range(1, cells // nx + 1):
+            if (cells // nx) % ny:
+                continue
+            counts = (nx, ny, cells // nx // ny)
+            edges = np.log(widths / np.asarray(counts))
+            cost = float(((edges - edges.mean()) ** 2).sum())
+            if best is None or cost < best[0] - 1e-12:
+                best = (cost, counts)
+    assert best is not None  # (cells, 1, 1) always divides
+    return best[1]
 
 
 class GridCells(nn.Module):

@@ -5,13 +5,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-TERMS = ("position", "log_quat", "grid")
+TERMS = ("position", "rotation", "grid")
 
 
 class NeuroLocLoss(nn.Module):
-    """L = |p - p'| e^-alpha + alpha + |log q - log q'| e^-beta + beta + |g - g'| e^-gamma + gamma.
+    """L = |p - p'| e^-alpha + alpha + |r - r'| e^-beta + beta + |g - g'| e^-gamma + gamma.
 
-    Each |.| is the mean absolute error over the batch and the three components (torch's L1Loss).
+    r is the rotation target (the paper's log q, or the 6-D columns). Each |.| is the mean absolute
+    error over the batch and the components (torch's L1Loss), computed in float32 also when the
+    network ran under bf16 autocast.
     alpha, beta and gamma are parameters: give them to the optimiser with the network's.
     """
 
@@ -22,12 +24,12 @@ class NeuroLocLoss(nn.Module):
         self.gamma = nn.Parameter(torch.tensor(float(gamma)))
 
     def forward(self, pred: dict[str, Tensor], target: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        """Return (total, {"position", "log_quat", "grid": the unweighted L1 terms})."""
-        terms = {k: torch.mean(torch.abs(pred[k] - target[k])) for k in TERMS}
+        """Return (total, {"position", "rotation", "grid": the unweighted L1 terms})."""
+        terms = {k: torch.mean(torch.abs(pred[k].float() - target[k].float())) for k in TERMS}
         total = (
             terms["position"] * torch.exp(-self.alpha)
             + self.alpha
-            + terms["log_quat"] * torch.exp(-self.beta)
+            + terms["rotation"] * torch.exp(-self.beta)
             + self.beta
             + terms["grid"] * torch.exp(-self.gamma)
             + self.gamma

@@ -1,6 +1,6 @@
 """NeuroLocNet: encoder -> [Hebbian storage] -> [direction attention] -> dropout -> three heads.
 
-Every variant keeps the three heads (position, log-quaternion, grid center) and is trained with
+Every variant keeps the three heads (position, rotation, grid center) and is trained with
 the same loss, so training, checkpoints and the exported file format are one for all of them:
 
 - posenet:  encoder + heads
@@ -9,7 +9,8 @@ the same loss, so training, checkpoints and the exported file format are one for
 - neuroloc: Hebbian storage + multi-head direction attention (the paper's full model)
 
 Outputs are in normalised units: position and grid are (p - mean) / std with the checkpoint's
-PoseStats, log_quat is qlog of the w-first orientation.
+PoseStats; rotation is the config's rotation target (neuroloc_ros.model.rotation): the orthonormal
+6-D columns for `r6d`, the log-quaternion for `logq`.
 
 Distributed training: the Hebbian storage M is a buffer that each forward in training mode
 replaces (not modifies) with an updated one. The trainer keeps ranks identical by averaging the
@@ -29,6 +30,7 @@ from neuroloc_ros.model.attention import DirectionAttention
 from neuroloc_ros.model.config import ModelConfig
 from neuroloc_ros.model.hebbian import HebbianStorage
 from neuroloc_ros.model.resnet import ResNetEncoder, load_resnet_weights
+from neuroloc_ros.model.rotation import rotation_dim, rotation_output
 
 
 class NeuroLocNet(nn.Module):
@@ -47,18 +49,20 @@ class NeuroLocNet(nn.Module):
             self.attention = DirectionAttention(d, heads, cfg.direction_bins, direction=full)
         self.dropout = nn.Dropout(cfg.dropout)
         self.position = nn.Linear(d, 3)
-        self.log_quat = nn.Linear(d, 3)
+        self.rotation_kind = cfg.rotation
+        self.rotation = nn.Linear(d, rotation_dim(cfg.rotation))
         self.grid = nn.Linear(d, 3)
 
     def forward(self, images: Tensor) -> dict[str, Tensor]:
-        """Normalised images (B, 3, S, S) -> {"position", "log_quat", "grid"}, each (B, 3)."""
+        """Normalised images (B, 3, S, S) -> {"position" (B, 3), "rotation" (B, 3 or 6), "grid" (B, 3)}."""
         x = self.encoder(images)
         if self.hebbian is not None:
             x = self.hebbian(x, self.training or self.online_memory)
         if self.attention is not None:
             x = self.attention(x)
         x = self.dropout(x)
-        return {"position": self.position(x), "log_quat": self.log_quat(x), "grid": self.grid(x)}
+        rotation = rotation_output(self.rotation(x), self.rotation_kind)
+        return {"position": self.position(x), "rotation": rotation, "grid": self.grid(x)}
 
 
 def build_model(cfg: ModelConfig) -> NeuroLocNet:

@@ -9,7 +9,7 @@ from typing import Any
 
 from neuroloc_ros.data import add_dataset_arguments
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.model.config import BACKBONES, VARIANTS
+from neuroloc_ros.model.config import BACKBONES, ROTATIONS, VARIANTS
 
 # command-line flag -> dotted config key
 FLAGS = {
@@ -21,6 +21,10 @@ FLAGS = {
     "batch_size": "batch_size",
     "lr": "lr",
     "seed": "seed",
+    "rotation": "model.rotation",
+    "precision": "precision",
+    "schedule": "schedule",
+    "pretrained_backbone": "backbone_weights",
 }
 
 
@@ -43,6 +47,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=int, metavar="N")
     parser.add_argument("--lr", type=float, metavar="X")
     parser.add_argument("--seed", type=int, metavar="N")
+    parser.add_argument("--rotation", choices=ROTATIONS, help="rotation target (default r6d; paper: logq)")
+    parser.add_argument(
+        "--precision", choices=("fp32", "bf16"), help="bf16: autocast + channels-last (AMX/AVX512-BF16, GPUs)"
+    )
+    parser.add_argument("--schedule", choices=("constant", "cosine"), help="learning-rate schedule")
+    parser.add_argument(
+        "--pretrained-backbone",
+        metavar="FILE",
+        help="torchvision ResNet state dict (config backbone_weights)",
+    )
     parser.add_argument(
         "--set",
         action="append",

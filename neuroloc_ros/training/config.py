@@ -8,6 +8,11 @@ short edge is always resized to it, as the exported model does), colour jitter 0
 to the three loss weights, which decay would pull towards 0). "The training batch is 1200" is read
 as 1200 epochs.
 
+Our defaults differ from the paper's in three places, each documented in docs/deviations/: model
+selection on a held-out tail of the training sequences (`validation: tail:0.1`, never the test
+split unless asked), the continuous 6-D rotation target (`model.rotation: r6d`), and the
+well-conditioned Hebbian storage. `config/paper.yaml` sets everything the paper sets.
+
 A YAML file holds any subset of the keys of `TrainConfig`, the network's under `model:`; overrides
 use dotted keys (`model.feat_dim=256`). Every resolved config is written beside its checkpoints.
 """
@@ -24,10 +29,14 @@ import yaml
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.model.config import ModelConfig
 from neuroloc_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
+from neuroloc_ros.training.schedule import SCHEDULES
 
 ROBOTCAR_JITTER = (0.7, 0.7, 0.7, 0.5)
 NO_JITTER = (0.0, 0.0, 0.0, 0.0)
 VALIDATION_CHOICES = "'test', 'none' or 'tail:F' with 0 < F < 1"
+PRECISIONS = ("fp32", "bf16")
+POSITION_SCALES = ("axis", "isotropic")
+TRAIN_CROPS = ("random", "center")
 CONFIG_NAME = "config.yaml"
 
 
@@ -38,8 +47,17 @@ class TrainConfig:
     color_jitter: brightness, contrast, saturation, hue; None means the paper's values on
     RobotCar and none elsewhere (`resolved` fills it in).
     validation: the frames for "best" selection and the covariance stored in the checkpoint:
-    'test' (the dataset's test split, as AtLoc/MapNet do), 'tail:F' (the last fraction F of each
-    training sequence, held out from training) or 'none'.
+    'tail:F' (the default: the last fraction F of each training sequence, held out from training),
+    'test' (the dataset's test split, as AtLoc/MapNet do: then best.pt is chosen on test frames and
+    flatters every number measured on them) or 'none'.
+    train_crop: 'random' (the paper's: a random crop of the resized image) or 'center' (the crop
+    the exported model takes). An off-centre crop looks like a turned camera with the same label,
+    so random crops blur rotation and position by up to atan(crop offset / focal length).
+    position_scale: 'axis' (AtLoc's per-axis deviations) or 'isotropic' (one deviation for all
+    three axes) to normalise position targets.
+    precision: 'fp32', or 'bf16' (autocast + channels-last; Hebbian storage and loss in float32).
+    schedule: 'constant' (the paper's) or 'cosine' decay to 0, each after warmup_epochs of linear
+    warm-up.
     num_workers: DataLoader workers; None means 0 when images are cached in memory (then the
     loader only crops) and min(4, CPUs) otherwise.
     cache_images: decode and resize every training image once, up front, and keep it in memory
@@ -66,8 +84,13 @@ class TrainConfig:
     cache_limit_mb: int = 4096
     checkpoint_every: int = 10
     validate_every: int = 5
-    validation: str = "test"
+    validation: str = "tail:0.1"
     device: str = "auto"
+    precision: str = "fp32"
+    position_scale: str = "axis"
+    train_crop: str = "random"
+    schedule: str = "constant"
+    warmup_epochs: float = 0.0
 
     def __post_init__(self) -> None:
         positive = ("epochs", "batch_size", "grid_cells", "checkpoint_every", "validate_every")
@@ -85,6 +108,27 @@ class TrainConfig:
         if len(self.image_mean) != 3 or len(self.image_std) != 3 or min(self.image_std) <= 0:
             raise NeuroLocError("train config: image_mean and image_std need 3 values, std > 0")
         validation_fraction(self.validation)
+        if self.precision not in PRECISIONS:
+            raise NeuroLocError(
+                f"train config: precision {self.precision!r} is not one of {', '.join(PRECISIONS)}"
+            )
+        if self.position_scale not in POSITION_SCALES:
+            raise NeuroLocError(
+                f"train config: position_scale {self.position_scale!r} is not one of "
+                f"{', '.join(POSITION_SCALES)}"
+            )
+        if self.train_crop not in TRAIN_CROPS:
+            raise NeuroLocError(
+                f"train config: train_crop {self.train_crop!r} is not one of {', '.join(TRAIN_CROPS)}"
+            )
+        if self.schedule not in SCHEDULES:
+            raise NeuroLocError(
+                f"train config: schedule {self.schedule!r} is not one of {', '.join(SCHEDULES)}"
+            )
+        if not 0.0 <= self.warmup_epochs < self.epochs:
+            raise NeuroLocError(
+                f"train config: warmup_epochs = {self.warmup_epochs} must be in [0, epochs = {self.epochs})"
+            )
 
     def resolved(self, dataset_format: str) -> TrainConfig:
         """A copy with the dataset-dependent defaults filled in."""
@@ -135,6 +179,11 @@ _FIELD_TYPES: dict[str, tuple[type, bool, int]] = {
     "validate_every": (int, False, 0),
     "validation": (str, False, 0),
     "device": (str, False, 0),
+    "precision": (str, False, 0),
+    "position_scale": (str, False, 0),
+    "train_crop": (str, False, 0),
+    "schedule": (str, False, 0),
+    "warmup_epochs": (float, False, 0),
 }
 
 

@@ -1,13 +1,16 @@
 """A torch Dataset over a PoseDataset: uint8 image crops and normalised pose and grid targets.
 
-Targets, per frame: position (p - mean) / std with the training PoseStats, log_quat = qlog of the
-w-first orientation, grid = the center of the frame's grid cell, normalised like the position.
+Targets, per frame: position (p - mean) / std with the training PoseStats, rotation = the model's
+rotation target of the w-first orientation (neuroloc_ros.model.rotation), grid = the center of the
+frame's grid cell, normalised like the position.
 
 Images are resized once so that their short side is the crop size. With `cache`, every image is
 decoded and resized up front (threads, a progress bar) and kept in memory when the whole set fits
 in `cache_limit_mb`; the loader then only crops, which costs far less than a training step.
-Random crops are drawn from a generator seeded by (seed, epoch, frame), so they do not depend on
-the order or the process that loads a frame: runs and resumed runs see the same crops.
+Training frames get random crops (`train_crop: random`) or the centre crop the exported model
+takes (`train_crop: center`). Random crops are drawn from a generator seeded by (seed, epoch,
+frame), so they do not depend on the order or the process that loads a frame: runs and resumed
+runs see the same crops.
 """
 
 from __future__ import annotations
@@ -25,29 +28,37 @@ from tqdm import tqdm
 
 from neuroloc_ros.checkpoint import PoseStats
 from neuroloc_ros.data import PoseDataset
-from neuroloc_ros.model.geometry import qlog
 from neuroloc_ros.model.grid import GridSpec
+from neuroloc_ros.model.rotation import rotation_target
 from neuroloc_ros.training.transforms import center_crop, random_crop, resize_short_edge
 
 MIN_STD_M = 0.01
 """Floor of the position deviation per axis, so a flat trajectory still normalises."""
 
 
-def pose_stats(positions: np.ndarray) -> PoseStats:
-    """Mean and standard deviation (floored at 1 cm) of training positions (N, 3)."""
-    std = np.maximum(positions.std(axis=0), MIN_STD_M)
+def pose_stats(positions: np.ndarray, scale: str = "axis") -> PoseStats:
+    """Mean and standard deviation (floored at 1 cm) of training positions (N, 3).
+
+    `axis` (AtLoc's): each axis by its own deviation. `isotropic`: every axis by the RMS of the
+    three, so the L1 loss weighs a metre alike on every axis and a flat axis (height, for a ground
+    robot) is not magnified (docs/deviations/position-scale.md).
+    """
+    std = positions.std(axis=0)
+    if scale == "isotropic":
+        std = np.full(3, np.sqrt(np.mean(std**2)))
+    std = np.maximum(std, MIN_STD_M)
     return PoseStats(tuple(positions.mean(axis=0).tolist()), tuple(std.tolist()))
 
 
 def pose_targets(
-    positions: np.ndarray, orientations: np.ndarray, stats: PoseStats, grid: GridSpec
+    positions: np.ndarray, orientations: np.ndarray, stats: PoseStats, grid: GridSpec, rotation: str
 ) -> dict[str, Tensor]:
-    """Normalised float32 targets {"position", "log_quat", "grid"}, each (N, 3)."""
+    """Normalised float32 targets {"position" (N, 3), "rotation" (N, 3 or 6), "grid" (N, 3)}."""
     mean, std = np.asarray(stats.mean), np.asarray(stats.std)
     centers = grid.center(grid.index(positions))
     return {
         "position": torch.from_numpy((positions - mean) / std).float(),
-        "log_quat": qlog(torch.from_numpy(orientations)).float(),
+        "rotation": rotation_target(torch.from_numpy(orientations), rotation).float(),
         "grid": torch.from_numpy((centers - mean) / std).float(),
     }
 
@@ -63,7 +74,9 @@ class PoseImages(Dataset):
         grid: GridSpec,
         size: int,
         *,
+        rotation: str,
         train: bool,
+        random_crops: bool = True,
         seed: int = 0,
         cache: bool = True,
         cache_limit_mb: int = 4096,
@@ -73,10 +86,11 @@ class PoseImages(Dataset):
         self.indices = list(indices)
         self.size = size
         self.train = train
+        self.random_crops = train and random_crops
         self.seed = seed
         self.epoch = 0
         self.targets = pose_targets(
-            dataset.positions()[self.indices], dataset.orientations()[self.indices], stats, grid
+            dataset.positions()[self.indices], dataset.orientations()[self.indices], stats, grid, rotation
         )
         self.images: list[Tensor] | None = None
         if cache:
@@ -117,7 +131,7 @@ class PoseImages(Dataset):
 
     def __getitem__(self, i: int) -> tuple[Tensor, dict[str, Tensor]]:
         image = self.images[i] if self.images is not None else self._load(i)
-        if self.train:
+        if self.random_crops:
             rng = np.random.default_rng((self.seed, self.epoch, self.indices[i]))
             image = random_crop(image, self.size, rng)
         else:

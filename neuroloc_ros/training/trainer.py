@@ -10,9 +10,13 @@ the dropout RNG and the colour-jitter generator are seeded from (seed, epoch, ra
 (seed, epoch, frame). Together with the model, optimiser and loss states in last.pt this makes a
 resumed run identical to an uninterrupted one on the CPU.
 
-Validation (`validation` in the config): the dataset's test split by default, as AtLoc and MapNet
-do, so best.pt is selected on test frames; 'tail:F' holds out the last fraction F of each training
-sequence instead; 'none' skips it (then there is no best.pt and the checkpoint has no validation).
+Validation (`validation` in the config): 'tail:F' (the default, F = 0.1) holds out the last
+fraction F of each training sequence, so best.pt is never chosen on the frames a report measures;
+'test' selects on the dataset's test split, as AtLoc and MapNet do (for their tables only); 'none'
+skips it (then there is no best.pt and the checkpoint has no validation).
+
+Precision: 'bf16' runs the forward pass under bfloat16 autocast on channels-last images (the Hebbian
+storage and the loss stay float32); the learning rate follows `schedule` per optimiser step.
 """
 
 from __future__ import annotations
@@ -37,13 +41,15 @@ from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.evaluation.metrics import FrameResults, summarize
 from neuroloc_ros.model import GridSpec, NeuroLocLoss, build_model, load_backbone_weights
-from neuroloc_ros.model.geometry import qexp
+from neuroloc_ros.model.rotation import rotation_to_quat
 from neuroloc_ros.training import distributed
 from neuroloc_ros.training.config import TrainConfig, validation_fraction, write_config
+from neuroloc_ros.training.precision import autocast, check_precision
+from neuroloc_ros.training.schedule import learning_rate
 from neuroloc_ros.training.torch_dataset import PoseImages, pose_stats
 from neuroloc_ros.training.transforms import color_jitter, normalize, to_unit
 
-TERMS = ("loss", "position", "log_quat", "grid")
+TERMS = ("loss", "position", "rotation", "grid")
 VALIDATION_KEYS = (
     "frames",
     "position_rmse_m",
@@ -124,14 +130,29 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.ctx = distributed.setup(cfg.device)
         self.progress = progress and self.ctx.is_main
+        check_precision(cfg.precision, self.ctx.device)
+        self.channels_last = cfg.precision == "bf16"
         train_idx, val_set, val_idx = split_validation(cfg, train_set, test_set)
         positions = train_set.positions()[train_idx]
-        self.stats: PoseStats = pose_stats(positions)
+        self.stats: PoseStats = pose_stats(positions, cfg.position_scale)
         self.grid = GridSpec.from_positions(positions, cells=cfg.grid_cells, margin=cfg.grid_margin)
         size = cfg.model.input_size
-        common = {"cache": cfg.cache_images, "cache_limit_mb": cfg.cache_limit_mb, "progress": self.progress}
+        common = {
+            "cache": cfg.cache_images,
+            "cache_limit_mb": cfg.cache_limit_mb,
+            "progress": self.progress,
+            "rotation": cfg.model.rotation,
+        }
         self.train_images = PoseImages(
-            train_set, train_idx, self.stats, self.grid, size, train=True, seed=cfg.seed, **common
+            train_set,
+            train_idx,
+            self.stats,
+            self.grid,
+            size,
+            train=True,
+            random_crops=cfg.train_crop == "random",
+            seed=cfg.seed,
+            **common,
         )
         self.val_images = (
             PoseImages(val_set, val_idx, self.stats, self.grid, size, train=False, **common)
@@ -151,6 +172,8 @@ class Trainer:
             load_backbone_weights(self.net, Path(cfg.backbone_weights))
         self.loss = NeuroLocLoss(cfg.loss_alpha, cfg.loss_beta, cfg.loss_gamma)
         self.net.to(self.ctx.device)
+        if self.channels_last:
+            self.net.to(memory_format=torch.channels_last)
         self.loss.to(self.ctx.device)
         self.objective = distributed.wrap(_Objective(self.net, self.loss), self.ctx)
         self.optimizer = torch.optim.Adam(
@@ -180,6 +203,8 @@ class Trainer:
             pin_memory=self.ctx.device.type == "cuda",
         )
         self.jitter = torch.Generator()
+        self.steps_per_epoch = max(1, len(self.loader))
+        self.step_count = 0
         self.start_epoch = 0
         self.best: float | None = None
         self.history: list[dict[str, Any]] = []
@@ -192,17 +217,30 @@ class Trainer:
         x = to_unit(images.to(self.ctx.device, non_blocking=True))
         if train and any(self.cfg.color_jitter):
             x = color_jitter(x, self.cfg.color_jitter, self.jitter)
-        return normalize(x, self.cfg.image_mean, self.cfg.image_std)
+        x = normalize(x, self.cfg.image_mean, self.cfg.image_std)
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
 
     def step(self, images: Tensor, targets: dict[str, Tensor]) -> dict[str, float]:
         """One optimiser step on a uint8 batch and its targets; returns the loss terms."""
+        cfg = self.cfg
         self.objective.train()
+        rate = learning_rate(
+            cfg.lr,
+            cfg.schedule,
+            self.step_count,
+            cfg.epochs * self.steps_per_epoch,
+            round(cfg.warmup_epochs * self.steps_per_epoch),
+        )
+        for group in self.optimizer.param_groups:
+            group["lr"] = rate
         x = self.prepare(images, train=True)
         targets = {k: v.to(self.ctx.device, non_blocking=True) for k, v in targets.items()}
-        total, terms = self.objective(x, targets)
+        with autocast(cfg.precision, self.ctx.device):
+            total, terms = self.objective(x, targets)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.optimizer.step()
+        self.step_count += 1
         distributed.average_buffers(self.net, self.ctx)
         return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
 
@@ -240,7 +278,7 @@ class Trainer:
             bar.set_postfix(
                 loss=f"{terms['loss']:.3f}",
                 pos=f"{terms['position']:.3f}",
-                rot=f"{terms['log_quat']:.3f}",
+                rot=f"{terms['rotation']:.3f}",
                 grid=f"{terms['grid']:.3f}",
                 img_s=f"{rate:.1f}",
             )
@@ -255,16 +293,17 @@ class Trainer:
             return None
         loader = DataLoader(self.val_images, batch_size=self.cfg.batch_size, shuffle=False)
         self.net.eval()
-        out: dict[str, list[Tensor]] = {"position": [], "log_quat": [], "grid": []}
+        out: dict[str, list[Tensor]] = {"position": [], "rotation": [], "grid": []}
         for images, _ in loader:
-            pred = self.net(self.prepare(images, train=False))
+            with autocast(self.cfg.precision, self.ctx.device):
+                pred = self.net(self.prepare(images, train=False))
             for k, chunks in out.items():
                 chunks.append(pred[k].float().cpu())
         self.net.train()
         mean, std = np.asarray(self.stats.mean), np.asarray(self.stats.std)
         position = torch.cat(out["position"]).double().numpy() * std + mean
         grid_position = torch.cat(out["grid"]).double().numpy() * std + mean
-        orientation = qexp(torch.cat(out["log_quat"])).double().numpy()
+        orientation = rotation_to_quat(torch.cat(out["rotation"]), self.cfg.model.rotation).double().numpy()
         dataset, idx = self.val_images.dataset, self.val_images.indices
         true_position = dataset.positions()[idx]
         frames = FrameResults(
@@ -294,6 +333,7 @@ class Trainer:
             validation=self.validation,
             train_state={
                 "epoch": epochs_done,
+                "step": self.step_count,
                 "optimizer": self.optimizer.state_dict(),
                 "loss": {k: v.detach().cpu() for k, v in self.loss.state_dict().items()},
                 "config": self.cfg.to_dict(),
@@ -315,6 +355,7 @@ class Trainer:
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.start_epoch = int(state["epoch"])
+        self.step_count = int(state.get("step", self.start_epoch * self.steps_per_epoch))
         self.best = state["best"]
         self.history = list(state["history"])
         self.validation = ckpt.validation
@@ -338,6 +379,9 @@ class Trainer:
         for epoch in epochs:
             record: dict[str, Any] = {"epoch": epoch + 1, **self.run_epoch(epoch)}
             record.update({k: float(getattr(self.loss, k).detach()) for k in ("alpha", "beta", "gamma")})
+            record["lr"] = self.optimizer.param_groups[0]["lr"]
+            if self.net.hebbian is not None:
+                record["eta"] = float(self.net.hebbian.eta().detach())
             done = epoch + 1
             final = done == cfg.epochs
             if main and (done % cfg.validate_every == 0 or final):
