@@ -203,3 +203,44 @@ def test_export_argument_errors(tmp_path, capsys, monkeypatch, args, expected):
     assert main(["export", *args]) == 2
     assert expected in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+
+
+def _format_one(tmp_path: Path, variant: str) -> Path:
+    """A checkpoint as format 1 wrote it: log_quat head, no rotation key, format marker 1."""
+    cfg = ModelConfig(variant=variant, backbone="resnet18", feat_dim=32, input_size=64, rotation="logq")
+    torch.manual_seed(0)
+    state = {
+        ("log_quat" + k[len("rotation") :] if k.startswith("rotation.") else k): v
+        for k, v in build_model(cfg).state_dict().items()
+    }
+    config = {k: v for k, v in cfg.to_dict().items() if k != "rotation"}
+    payload = {
+        "format": "neuroloc_ros/checkpoint/1",
+        "model_config": config,
+        "state_dict": state,
+        "pose_stats": STATS.to_dict(),
+        "grid": GRID.to_dict(),
+        "normalization": {"mean": [0.5] * 3, "std": [0.25] * 3},
+        "dataset": {"name": "7scenes", "frames": 3},
+        "validation": None,
+        "train_state": {"epoch": 1},
+    }
+    path = tmp_path / f"old-{variant}.pt"
+    torch.save(payload, path)
+    return path
+
+
+def test_an_old_format_checkpoint_exports_or_says_in_one_line_why_not(tmp_path: Path, capsys):
+    old = _format_one(tmp_path, "base")
+    assert main(["export", str(old), "-o", str(tmp_path / "old.pt")]) == 0
+    meta = read_metadata(tmp_path / "old.pt")
+    assert meta["model_config"]["rotation"] == "logq"
+    pred = Localizer(tmp_path / "old.pt").predict(images(2))
+    np.testing.assert_allclose(np.linalg.norm(pred.orientation_wxyz, axis=1), 1.0, atol=1e-5)
+    capsys.readouterr()
+    hebbian = _format_one(tmp_path, "neuroloc")
+    assert main(["export", str(hebbian), "-o", str(tmp_path / "no.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "predates the well-conditioned Hebbian storage" in err
+    assert not (tmp_path / "no.pt").exists()

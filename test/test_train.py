@@ -221,7 +221,7 @@ def test_warm_up_then_cosine_decay_is_a_function_of_the_step():
     assert rates[9] == pytest.approx(1.0)
     assert rates[10] == pytest.approx(1.0)
     assert rates[55] == pytest.approx(0.5)
-    assert all(a >= b for a, b in itertools.pairwise(rates))
+    assert all(a >= b for a, b in itertools.pairwise(rates[10:]))
     assert rates[-1] < 0.001
     assert [learning_rate(1.0, "constant", step, 100, 0) for step in (0, 50, 99)] == [1.0, 1.0, 1.0]
 
@@ -230,8 +230,9 @@ def test_warm_up_then_cosine_decay_is_a_function_of_the_step():
     not cpu_has_bf16(),
     reason="this CPU has no native bfloat16",
 )
-def test_bf16_training_resumes_bit_for_bit_with_a_cosine_schedule(synth_scene: Path, tmp_path: Path):
-    extra = ("--precision", "bf16", "--schedule", "cosine", "--set", "warmup_epochs=1", *COMMON)
+def test_bf16_training_with_warm_up_resumes_bit_for_bit(synth_scene: Path, tmp_path: Path):
+    # constant after the warm-up: a cosine schedule spans `epochs`, which this test changes on resume
+    extra = ("--precision", "bf16", "--schedule", "constant", "--set", "warmup_epochs=1.5", *COMMON)
     train_cli(synth_scene, tmp_path / "straight", "--epochs", "3", *extra)
     train_cli(synth_scene, tmp_path / "resumed", "--epochs", "2", *extra)
     train_cli(synth_scene, tmp_path / "resumed", "--epochs", "3", "--resume")
@@ -242,6 +243,6 @@ def test_bf16_training_resumes_bit_for_bit_with_a_cosine_schedule(synth_scene: P
     for name, tensor in a.state_dict.items():
         assert torch.equal(tensor, b.state_dict[name]), name
     history = a.train_state["history"]
-    assert history[0]["lr"] < history[1]["lr"] or history[1]["lr"] > history[2]["lr"]
+    assert history[0]["lr"] < history[1]["lr"] == history[2]["lr"]  # warm-up ends within epoch 2
     assert [row["lr"] for row in history] == [row["lr"] for row in b.train_state["history"]]
     assert all(np.isfinite(row["loss"]) for row in history)

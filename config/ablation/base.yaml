@@ -1,33 +1,28 @@
-# The reduced CPU config of the ablation (README "Accuracy check"). Every variant trains with it;
-# the variant comes from --variant. Model and optimiser are config/demo.yaml's, so the neuroloc
-# row is the bundled demo model's recipe on the same scene (the demo scene without --bag):
-#   neuroloc synth out/ablation2/scene --seed 5 --frames 150 --size 160x120 --train-sequences 4
-#   OMP_NUM_THREADS=1 nice neuroloc train 7scenes out/ablation2/scene \
-#       --config config/ablation/base.yaml --variant V --out out/ablation2/V
-#   neuroloc export out/ablation2/V/last.pt -o out/ablation2/V/model.pt
-#   neuroloc eval out/ablation2/V/model.pt 7scenes out/ablation2/scene --baselines \
-#       --out out/ablation2/V/eval
-# for V in posenet, base, hebbian, neuroloc.
-# Changes from the paper's defaults, all for a CPU budget of minutes per variant:
-#   backbone resnet18 instead of resnet34, D = 256 instead of 2048, 96 px crops instead of 256,
-#   10 epochs instead of 1200 (a smaller, faster network that the 600 training images can fit);
-#   no ImageNet weights (none are available offline), so the backbone trains from scratch, hence
-#   lr 1e-3 instead of 3e-5, batch 32 instead of 128 (more steps per epoch), dropout 0.2 instead
-#   of 0.5 and weight decay 0 instead of 5e-3 (with the paper's decay and dropout a first attempt
-#   underfitted: training position L1 stalled at 0.53 normalised units after 25 epochs).
-#   validate_every 1 instead of 5 (demo: 4) only logs the test median every epoch, to judge the
-#   noise; validation draws no training randomness (the RNGs are seeded per epoch).
+# The ablation recipe (README "Accuracy check"): the demo's recipe (config/demo.yaml) at a budget
+# that fits 12 runs (4 variants x 3 seeds) on a 2-core CPU; the variant and seed come from the flags:
+#   neuroloc synth out/ablation/scene --seed 5 --frames 150 --size 160x120 --train-sequences 4
+#   OMP_NUM_THREADS=1 neuroloc train 7scenes out/ablation/scene --config config/ablation/base.yaml \
+#       --variant V --seed S --out out/ablation/V-S
+#   neuroloc export out/ablation/V-S/best.pt -o out/ablation/V-S/model.pt
+#   neuroloc eval out/ablation/V-S/model.pt 7scenes out/ablation/scene --baselines --out out/ablation/V-S/test
+#   neuroloc eval out/ablation/V-S/model.pt 7scenes out/ablation/scene --split train --out out/ablation/V-S/train
+# Model selection (best.pt) is on the held-out last 10 % of each training pass, never the test pass.
 model:
   backbone: resnet18
   feat_dim: 256
   input_size: 96
   dropout: 0.2
-epochs: 10
+  rotation: r6d
+epochs: 40
 batch_size: 32
 lr: 1.0e-3
 weight_decay: 0.0
+schedule: cosine
+warmup_epochs: 2
+precision: bf16
+train_crop: random
 seed: 0
-validation: test
-validate_every: 1
-checkpoint_every: 4
+validation: tail:0.1
+validate_every: 5
+checkpoint_every: 5
 device: cpu

@@ -6,6 +6,11 @@ on the device) runs full training steps from its DataLoader; the same step then 
 batches already in memory. Rounds alternate between the two so that load on a shared machine
 hits both alike. The ratio loader / in-memory is the goal (>= 0.9); the one-off set-up (decode +
 resize of every training image into the cache, building the model) is reported separately.
+
+Then the precision ratio: the same in-memory steps (resnet18, D 256, --precision-size px, batch
+--precision-batch) with `precision: bf16` (autocast + channels-last) against fp32, at the same thread
+count, alternating rounds; bf16 / fp32 images per second is the goal (>= 1.8). Skipped, and said so,
+on a CPU without native bfloat16.
 """
 
 from __future__ import annotations
@@ -26,6 +31,12 @@ def register(benches: argparse._SubParsersAction) -> None:
     parser.add_argument("--steps", type=int, default=3, help="timed steps per round and mode (%(default)s)")
     parser.add_argument("--rounds", type=int, default=2, help="alternating rounds (%(default)s)")
     parser.add_argument("--variant", default="neuroloc", help="%(default)s (resnet18, D = 256)")
+    parser.add_argument(
+        "--precision-size", type=int, default=96, help="crop size of the precision ratio (%(default)s)"
+    )
+    parser.add_argument(
+        "--precision-batch", type=int, default=32, help="batch of the precision ratio (%(default)s)"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)
 
@@ -64,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
                 trainer.step(images, targets)
             memory_s += time.perf_counter() - start
         trainer.close()
+        precision = precision_ratio(args, train_set, Path(tmp))
     images = args.rounds * per_round
     result = {
         "input_size": args.input_size,
@@ -75,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         "loader_images_per_s": round(images / loader_s, 2),
         "memory_images_per_s": round(images / memory_s, 2),
         "ratio": round(memory_s / loader_s, 3),
+        **precision,
     }
     if args.json:
         print(json.dumps(result))
@@ -85,4 +98,60 @@ def run(args: argparse.Namespace) -> int:
             f"tensors in memory {result['memory_images_per_s']} images/s, ratio {result['ratio']} "
             f"(goal >= 0.9); set-up (image cache, model) {cache_s:.1f} s, workers {result['num_workers']}"
         )
+        if "bf16_fp32_ratio" in precision:
+            p = precision
+            print(
+                f"precision at {args.precision_size} px, batch {args.precision_batch}, "
+                f"{p['threads']} threads, fp32 {p['fp32_images_per_s']} images/s, "
+                f"bf16 {p['bf16_images_per_s']} images/s: "
+                f"bf16/fp32 {p['bf16_fp32_ratio']} (goal >= 1.8)"
+            )
+        else:
+            print(f"precision ratio skipped: {precision['bf16_skipped']}")
     return 0
+
+
+def precision_ratio(args: argparse.Namespace, train_set: object, tmp: Path) -> dict[str, object]:
+    """bf16 / fp32 images per second of in-memory training steps at the same thread count."""
+    import torch
+
+    from neuroloc_ros.model import ModelConfig
+    from neuroloc_ros.training.config import TrainConfig
+    from neuroloc_ros.training.precision import cpu_has_bf16
+    from neuroloc_ros.training.trainer import Trainer
+
+    if not cpu_has_bf16():
+        return {"bf16_skipped": "this CPU has no native bfloat16 (AVX512-BF16, AMX or Arm BF16)"}
+    model = ModelConfig(
+        variant=args.variant, backbone="resnet18", feat_dim=256, input_size=args.precision_size
+    )
+    trainers, batches = {}, {}
+    for name in ("fp32", "bf16"):
+        cfg = TrainConfig(
+            model=model,
+            batch_size=args.precision_batch,
+            lr=1e-4,
+            validation="none",
+            precision=name,
+            device="cpu",
+        )
+        trainers[name] = Trainer(cfg, train_set, None, tmp / name, progress=False)
+        trainers[name].seed_epoch(0)
+        batches[name] = list(itertools.islice(iter(trainers[name].loader), args.steps))
+        trainers[name].step(*batches[name][0])  # warm-up
+    seconds = dict.fromkeys(trainers, 0.0)
+    for _ in range(args.rounds):
+        for name, trainer in trainers.items():
+            start = time.perf_counter()
+            for images, targets in batches[name]:
+                trainer.step(images, targets)
+            seconds[name] += time.perf_counter() - start
+    for trainer in trainers.values():
+        trainer.close()
+    images = args.rounds * sum(len(b[0]) for b in batches["fp32"])
+    return {
+        "threads": torch.get_num_threads(),
+        "fp32_images_per_s": round(images / seconds["fp32"], 2),
+        "bf16_images_per_s": round(images / seconds["bf16"], 2),
+        "bf16_fp32_ratio": round(seconds["fp32"] / seconds["bf16"], 3),
+    }

@@ -61,8 +61,11 @@ def _median_errors(localizer: Localizer, dataset: PoseDataset, indices: list[int
 
 
 def online_drift(model: Path, dataset: PoseDataset, frames: int) -> dict[str, Any]:
-    """Median errors over the first `frames` frames served one by one, storage frozen vs online."""
-    indices = list(range(min(frames, len(dataset))))
+    """Median errors over `frames` frames served one by one, storage frozen vs online.
+
+    The frames are the dataset's in order, from the start again when it has fewer.
+    """
+    indices = [i % len(dataset) for i in range(frames)]
     frozen = _median_errors(Localizer(model), dataset, indices)
     online = Localizer(model)
     online.set_online_memory(True)

@@ -41,7 +41,7 @@ def quat_to_matrix(q: Tensor) -> Tensor:
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
     ]  # fmt: skip
-    return torch.stack(rows, dim=-1).reshape((*q.shape[:-1], 3, 3))
+    return torch.stack(rows, dim=-1).unflatten(-1, (3, 3))
 
 
 def matrix_to_quat(r: Tensor) -> Tensor:
@@ -66,7 +66,7 @@ def matrix_to_quat(r: Tensor) -> Tensor:
         dim=-2,
     )  # (..., 4, 4): row k is 2 sqrt(t_k) q
     best = torch.argmax(t, dim=-1, keepdim=True)
-    q = torch.gather(candidates, -2, best.unsqueeze(-1).expand((*best.shape, 4))).squeeze(-2)
+    q = torch.gather(candidates, -2, best.unsqueeze(-1).expand_as(candidates[..., :1, :])).squeeze(-2)
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
     return torch.where(q[..., :1] < 0, -q, q)
 
