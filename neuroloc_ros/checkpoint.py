@@ -59,6 +59,8 @@ class Checkpoint:
     dataset: {"name", "root", "split", "frames"}. validation (or None): {"frames": int,
     "position_rmse_m": [3], "orientation_rmse_rad": [3], "median_position_m": float,
     "median_rotation_deg": float}. train_state is opaque here (the trainer's optimiser/loss/RNG).
+    uncertainty (or None): the per-frame uncertainty calibration fitted on the validation frames
+    (neuroloc_ros.model.uncertainty.calibrate).
     """
 
     model_config: dict[str, Any]
@@ -69,6 +71,7 @@ class Checkpoint:
     dataset: dict[str, Any] = field(default_factory=dict)
     validation: dict[str, Any] | None = None
     train_state: dict[str, Any] | None = None
+    uncertainty: dict[str, list[float]] | None = None
 
 
 def save_checkpoint(path: Path, ckpt: Checkpoint) -> None:
@@ -115,6 +118,7 @@ def load_checkpoint(path: Path) -> Checkpoint:
             dataset=dict(payload["dataset"]),
             validation=payload["validation"],
             train_state=payload["train_state"],
+            uncertainty=payload.get("uncertainty"),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise NeuroLocError(f"{path}: malformed checkpoint ({exc})") from None

@@ -52,6 +52,7 @@ def build_exported(
     pose_stats: PoseStats,
     grid: GridSpec,
     precision: str = "fp32",
+    uncertainty: dict[str, list[float]] | None = None,
 ) -> ExportedNeuroLoc:
     """Wrap an eager network (put into eval mode; cast for bf16) for scripting."""
     import torch
@@ -74,6 +75,7 @@ def build_exported(
         pose_std=pose_stats.std,
         grid=grid,
         bf16=precision == "bf16",
+        uncertainty=uncertainty,
     )
 
 
@@ -107,9 +109,16 @@ def _export(
     grid: GridSpec,
     dataset: dict[str, Any],
     validation: dict[str, Any] | None,
+    uncertainty: dict[str, list[float]] | None = None,
 ) -> Path:
     module = build_exported(
-        net, cfg, normalization=normalization, pose_stats=pose_stats, grid=grid, precision=precision
+        net,
+        cfg,
+        normalization=normalization,
+        pose_stats=pose_stats,
+        grid=grid,
+        precision=precision,
+        uncertainty=uncertainty,
     )
     metadata = {
         "variant": cfg.variant,
@@ -124,6 +133,7 @@ def _export(
         "grid": grid.to_dict(),
         "dataset": dataset,
         "validation": validation,
+        "uncertainty": uncertainty,
     }
     return _write(module, metadata, out)
 
@@ -153,6 +163,7 @@ def export_checkpoint(
         grid=GridSpec.from_dict(ckpt.grid),
         dataset=ckpt.dataset,
         validation=ckpt.validation,
+        uncertainty=ckpt.uncertainty,
     )
 
 

@@ -16,12 +16,18 @@ from neuroloc_ros.export import read_metadata
 
 @dataclass(frozen=True)
 class Prediction:
-    """Per-image outputs, always with the batch dimension B."""
+    """Per-image outputs, always with the batch dimension B.
+
+    covariance and confidence come from models exported with an uncertainty calibration
+    (neuroloc_ros.model.uncertainty); they are None for older files.
+    """
 
     position: np.ndarray  # (B, 3) float64, metres
     orientation_wxyz: np.ndarray  # (B, 4) float64, unit, w >= 0
     grid_center: np.ndarray  # (B, 3) float64, metres
     grid_index: np.ndarray  # (B,) int64
+    covariance: np.ndarray | None = None  # (B, 6, 6) float64: x y z (m^2), rotation about map axes (rad^2)
+    confidence: np.ndarray | None = None  # (B,) float64 in [0, 1]
 
 
 def file_sha256(path: Path) -> str:
@@ -96,4 +102,18 @@ class Localizer:
             orientation_wxyz=out["orientation_wxyz"].cpu().numpy().astype(np.float64),
             grid_center=out["grid_center"].cpu().numpy().astype(np.float64),
             grid_index=out["grid_index"].cpu().numpy().astype(np.int64),
+            covariance=out["covariance"].cpu().numpy().astype(np.float64) if "covariance" in out else None,
+            confidence=out["confidence"].cpu().numpy().astype(np.float64) if "confidence" in out else None,
         )
+
+
+def uncertainty_columns(pred: Prediction) -> dict[str, np.ndarray]:
+    """Per-frame report columns of a prediction's uncertainty ({} for models without it)."""
+    if pred.covariance is None or pred.confidence is None:
+        return {}
+    variances = np.diagonal(pred.covariance, axis1=1, axis2=2)
+    return {
+        "sigma_position_m": np.sqrt(variances[:, :3].mean(axis=1)),
+        "sigma_rotation_deg": np.degrees(np.sqrt(variances[:, 3:].mean(axis=1))),
+        "confidence": pred.confidence,
+    }

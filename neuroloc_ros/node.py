@@ -37,7 +37,7 @@ from visualization_msgs.msg import Marker
 from msg_adapters.image import ImageConversionError, compressed_to_rgb, image_to_rgb
 from msg_adapters.pose import compose, wxyz_to_xyzw, xyzw_to_wxyz
 from neuroloc_ros.errors import NeuroLocError, first_line
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.inference import Localizer, Prediction
 from neuroloc_ros.model.grid import GridSpec
 from neuroloc_ros.node_params import (
     MODEL_PARAMETERS,
@@ -121,6 +121,17 @@ def output_constants(settings: NodeSettings, model: ServingModel) -> OutputConst
         covariance=np.diag(covariance_diagonal(settings, model.localizer.metadata)).ravel().tolist(),
         cell_size=tuple(float(v) for v in model.grid.cell_size),
     )
+
+
+def frame_covariance(settings: NodeSettings, prediction: Prediction, constant: list[float]) -> list[float]:
+    """The frame's 6 x 6 covariance, row-major.
+
+    The model's per-frame one when it has it and `pose_covariance_diagonal` is not set, else the
+    constant (the parameter, or the validation RMS errors squared).
+    """
+    if settings.pose_covariance_diagonal is not None or prediction.covariance is None:
+        return constant
+    return prediction.covariance[0].ravel().tolist()
 
 
 def load_model(settings: NodeSettings) -> ServingModel:
@@ -328,7 +339,7 @@ class NeuroLocNode(LifecycleNode):
             self._constants = cached
         return cached[2]
 
-    def _publish(self, stamp: Any, prediction: Any, model: ServingModel) -> None:
+    def _publish(self, stamp: Any, prediction: Prediction, model: ServingModel) -> None:
         s = self.settings
         const = self._output_constants(model)
         position, quat = compose(
@@ -345,7 +356,7 @@ class NeuroLocNode(LifecycleNode):
         self._outputs["pose"].publish(pose)
         with_cov = PoseWithCovarianceStamped(header=header)
         with_cov.pose.pose = pose.pose
-        with_cov.pose.covariance = const.covariance
+        with_cov.pose.covariance = frame_covariance(s, prediction, const.covariance)
         self._outputs["pose_cov"].publish(with_cov)
         if not s.publish_grid:
             return

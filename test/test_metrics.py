@@ -93,3 +93,27 @@ def test_retrieval_returns_the_pose_of_the_most_similar_thumbnail():
     query = np.clip(images[2].astype(int) * 1.2 + 10 + rng.integers(-5, 6, images[2].shape), 0, 255)
     p, _ = retrieval.query(thumbnail(query.astype(np.uint8))[None])
     assert p[0] == pytest.approx(positions[2])
+
+
+def test_uncertainty_summary_counts_the_95_ellipsoid_and_ranks_confidence():
+    from neuroloc_ros.evaluation.metrics import spearman, uncertainty_summary
+
+    rng = np.random.default_rng(0)
+    sigma = rng.uniform(0.05, 1.0, 4000)
+    position_err = np.linalg.norm(rng.normal(size=(4000, 3)) * sigma[:, None], axis=1)  # 3-D Gaussian
+    rotation_err = np.degrees(position_err)
+    extra = {
+        "sigma_position_m": sigma,
+        "sigma_rotation_deg": np.degrees(sigma),
+        "confidence": 1 / (1 + sigma),
+    }
+    summary = uncertainty_summary(extra, position_err, rotation_err)
+    assert summary["inside_95_position"] == pytest.approx(0.95, abs=0.015)
+    assert summary["spearman_confidence_position"] < -0.4
+    curve = summary["sparsification_position_m"]
+    assert curve[0] == pytest.approx(np.median(position_err))
+    assert curve[-1] < 0.5 * curve[0]
+    halved = uncertainty_summary({**extra, "sigma_position_m": sigma / 2}, position_err, rotation_err)
+    assert halved["inside_95_position"] < 0.7  # an over-confident covariance is caught
+    assert uncertainty_summary({}, position_err, rotation_err) is None
+    assert spearman(np.array([1.0, 2.0, 2.0, 3.0]), np.array([4.0, 3.0, 3.0, 1.0])) == pytest.approx(-1.0)

@@ -246,3 +246,33 @@ def test_bf16_training_with_warm_up_resumes_bit_for_bit(synth_scene: Path, tmp_p
     assert history[0]["lr"] < history[1]["lr"] == history[2]["lr"]  # warm-up ends within epoch 2
     assert [row["lr"] for row in history] == [row["lr"] for row in b.train_state["history"]]
     assert all(np.isfinite(row["loss"]) for row in history)
+
+
+def test_a_number_without_a_dot_is_a_number_on_the_command_line():
+    from neuroloc_ros.training.config import parse_assignment
+
+    assert parse_assignment("weight_decay=5e-4") == ("weight_decay", 5e-4)
+    assert parse_assignment("validation=tail:0.1") == ("validation", "tail:0.1")
+    assert load_config(None, dict([parse_assignment("lr=1e-3")])).lr == 1e-3
+
+
+def test_the_checkpoint_carries_an_uncertainty_calibration_that_the_export_serves(
+    straight_run: Path, tmp_path: Path
+):
+    from neuroloc_ros.export import export_checkpoint, read_metadata
+    from neuroloc_ros.inference import Localizer
+
+    ckpt = load_checkpoint(straight_run / "last.pt")
+    assert len(ckpt.uncertainty["coefficients"]) == 6
+    assert all(c > 0 for c in ckpt.uncertainty["coefficients"])
+    rgb = np.random.default_rng(0).integers(0, 256, (3, 60, 80, 3), dtype=np.uint8)
+    for precision in ("fp32", "bf16"):
+        path = export_checkpoint(ckpt, tmp_path / f"{precision}.pt", precision)
+        assert read_metadata(path)["uncertainty"] == ckpt.uncertainty
+        first, again = Localizer(path).predict(rgb), Localizer(path).predict(rgb)
+        assert first.covariance.shape == (3, 6, 6)
+        variances = np.diagonal(first.covariance, axis1=1, axis2=2)
+        assert (variances > 0).all()
+        np.testing.assert_array_equal(first.covariance, np.einsum("bij->bji", first.covariance))
+        assert ((first.confidence > 0) & (first.confidence <= 1)).all()
+        np.testing.assert_array_equal(first.confidence, again.confidence)  # fixed masks: deterministic

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.evaluation.baselines import Retrieval, mean_pose, thumbnail, thumbnails
 from neuroloc_ros.evaluation.metrics import FrameResults
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.inference import Localizer, uncertainty_columns
 from neuroloc_ros.model.grid import GridSpec
 
 MEAN_POSE = "mean pose"
@@ -40,6 +40,8 @@ def _results(
     position: np.ndarray,
     orientation: np.ndarray,
     pred_grid: np.ndarray,
+    *,
+    extra: dict[str, np.ndarray] | None = None,
 ) -> FrameResults:
     true_position = test_set.positions()
     return FrameResults(
@@ -51,6 +53,7 @@ def _results(
         pred_orientation=orientation,
         true_grid_index=grid.index(true_position),
         pred_grid_index=pred_grid,
+        extra=extra or {},
     )
 
 
@@ -69,6 +72,7 @@ def evaluate(
     n = len(test_set)
     position, orientation = np.zeros((n, 3)), np.zeros((n, 4))
     pred_grid = np.zeros(n, dtype=np.int64)
+    uncertainty: dict[str, np.ndarray] = {}
     queries: list[np.ndarray] = []
     bar = tqdm(total=n, desc="evaluating", unit="img", file=sys.stderr, disable=not progress, leave=False)
     start = 0
@@ -84,6 +88,8 @@ def evaluate(
         position[start:stop] = pred.position
         orientation[start:stop] = pred.orientation_wxyz
         pred_grid[start:stop] = pred.grid_index
+        for key, values in uncertainty_columns(pred).items():
+            uncertainty.setdefault(key, np.zeros(n))[start:stop] = values
         if train_set is not None:
             queries += [thumbnail(image) for image in images]
         bar.update(len(images))
@@ -108,4 +114,5 @@ def evaluate(
         near_p, near_q = retrieval.query(np.stack(queries))
         baselines[RETRIEVAL] = _results(test_set, grid, near_p, near_q, grid.index(near_p))
         meta["train_frames"] = len(train_set)
-    return Evaluation(_results(test_set, grid, position, orientation, pred_grid), baselines, meta)
+    model = _results(test_set, grid, position, orientation, pred_grid, extra=uncertainty)
+    return Evaluation(model, baselines, meta)

@@ -12,7 +12,12 @@ numbers the paper reports:
 - per-axis RMS of the position error (m) and of the rotation error vector (rad), the rotation
   vector of q_true^-1 q_pred (angle times axis, in the true camera frame);
 - `near_fold`: rotation errors of the frames whose true |w| < 0.1 (a half turn from the world
-  axes, where the paper's w >= 0 log-quaternion target flips) against those with |w| >= 0.3.
+  axes, where the paper's w >= 0 log-quaternion target flips) against those with |w| >= 0.3;
+- `uncertainty` (when the frames carry the model's `sigma_position_m`, `sigma_rotation_deg` and
+  `confidence` columns): the share of frames whose position error lies inside the 95 % ellipsoid
+  of the predicted covariance (and the same for rotation), the Spearman rank correlation of
+  confidence with the errors (negative is good), and the sparsification curve: the median errors
+  of the most confident x % of the frames.
 """
 
 from __future__ import annotations
@@ -26,6 +31,8 @@ from numpy.typing import ArrayLike
 from msg_adapters.pose import canonical, quat_conjugate, quat_multiply, quat_to_rotvec, rotation_error_deg
 from neuroloc_ros.errors import NeuroLocError
 
+CHI2_3_95 = 7.814727903251178  # 0.95 quantile of chi-square, 3 degrees of freedom
+SPARSIFICATION_KEEP = (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1)
 NEAR_FOLD_W = 0.1
 FAR_FOLD_W = 0.3
 # (metres, degrees): a frame counts when both errors are within the pair.
@@ -145,7 +152,56 @@ def summarize(frames: FrameResults) -> dict[str, Any]:
     summary["position_rmse_m"] = np.sqrt(np.mean(axis_err**2, axis=0)).tolist()
     summary["orientation_rmse_rad"] = np.sqrt(np.mean(rot_vec**2, axis=0)).tolist()
     summary["near_fold"] = near_fold(frames.true_orientation, rotation_err)
+    summary["uncertainty"] = uncertainty_summary(frames.extra, position_err, rotation_err)
     return summary
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation of two (N,) arrays (average ranks for ties)."""
+
+    def ranks(x: np.ndarray) -> np.ndarray:
+        order = np.argsort(x, kind="stable")
+        starts = np.r_[0, np.flatnonzero(np.diff(x[order])) + 1]
+        ends = np.r_[starts[1:], len(x)]
+        r = np.empty(len(x))
+        for start, end in zip(starts, ends, strict=True):
+            r[order[start:end]] = (start + end - 1) / 2.0
+        return r
+
+    ra, rb = ranks(np.asarray(a, float)), ranks(np.asarray(b, float))
+    if ra.std() == 0 or rb.std() == 0:
+        return 0.0
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def sparsification(confidence: np.ndarray, errors: np.ndarray) -> list[float]:
+    """Median error of the most confident x % of the frames, for x in SPARSIFICATION_KEEP."""
+    order = np.argsort(-confidence, kind="stable")
+    return [
+        float(np.median(errors[order[: max(1, round(keep * len(errors)))]])) for keep in SPARSIFICATION_KEEP
+    ]
+
+
+def uncertainty_summary(
+    extra: dict[str, np.ndarray], position_err: np.ndarray, rotation_err: np.ndarray
+) -> dict[str, Any] | None:
+    """How well the model's per-frame uncertainty tells good frames from bad (None without it)."""
+    if not {"sigma_position_m", "sigma_rotation_deg", "confidence"} <= set(extra):
+        return None
+    sigma_p = np.maximum(np.asarray(extra["sigma_position_m"], float), 1e-12)
+    sigma_r = np.maximum(np.asarray(extra["sigma_rotation_deg"], float), 1e-12)
+    confidence = np.asarray(extra["confidence"], float)
+    return {
+        "inside_95_position": float(np.mean(position_err**2 <= CHI2_3_95 * sigma_p**2)),
+        "inside_95_rotation": float(np.mean(rotation_err**2 <= CHI2_3_95 * sigma_r**2)),
+        "spearman_confidence_position": spearman(confidence, position_err),
+        "spearman_confidence_rotation": spearman(confidence, rotation_err),
+        "median_sigma_position_m": float(np.median(sigma_p)),
+        "median_sigma_rotation_deg": float(np.median(sigma_r)),
+        "sparsification_keep": list(SPARSIFICATION_KEEP),
+        "sparsification_position_m": sparsification(confidence, position_err),
+        "sparsification_rotation_deg": sparsification(confidence, rotation_err),
+    }
 
 
 def near_fold(true_orientation: np.ndarray, rotation_err: np.ndarray) -> dict[str, Any]:

@@ -40,6 +40,7 @@ from neuroloc_ros.evaluation.metrics import (
     per_frame_errors,
     summarize,
     threshold_name,
+    uncertainty_summary,
 )
 
 FILES = ("report.json", "per_frame.csv", "pred.tum", "gt.tum", "report.png", "table.txt")
@@ -126,6 +127,14 @@ def write_tum(path: Path, timestamps_ns: np.ndarray, position: np.ndarray, orien
             handle.write(f"{seconds} {' '.join(f'{v:.6f}' for v in (*p, *q))}\n")
 
 
+def _fold_cell(fold: Mapping[str, Any] | None) -> str:
+    """Mean rotation error near the w = 0 fold against the rest, e.g. '4.1° / 3.2° (n=12)'."""
+    if not fold or fold.get("mean_ratio") is None:
+        return "-"
+    near, far = fold["near_mean_rotation_deg"], fold["far_mean_rotation_deg"]
+    return f"{near:.1f}° / {far:.1f}° (n={fold['near_frames']})"
+
+
 def format_table(summary: Mapping[str, Any]) -> str:
     """The paper-format table: median and mean (m, deg), threshold shares, grid accuracy per method."""
     scene = summary["scene"]
@@ -147,7 +156,19 @@ def format_table(summary: Mapping[str, Any]) -> str:
     lines = [" | ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)) for r in rows]
     lines.insert(1, "-+-".join("-" * w for w in widths))
     frames = next(iter(summary["methods"].values()))["frames"]
+    folds = [f"{name} {_fold_cell(s.get('near_fold'))}" for name, s in summary["methods"].items()]
+    if any(not f.endswith("-") for f in folds):
+        lines.append(
+            "mean rotation error near the w = 0 fold (|w| < 0.1) / elsewhere (|w| >= 0.3): "
+            + "; ".join(folds)
+        )
     return f"{scene}: {frames} frames\n" + "\n".join(lines)
+
+
+def summarize_uncertainty(result: FrameResults) -> dict[str, Any] | None:
+    """The uncertainty part of the summary of `result` (None without uncertainty columns)."""
+    position_err, rotation_err = per_frame_errors(result)
+    return uncertainty_summary(result.extra, position_err, rotation_err)
 
 
 def _plot(path: Path, result: FrameResults, title: str) -> None:
@@ -159,8 +180,9 @@ def _plot(path: Path, result: FrameResults, title: str) -> None:
     position_err, rotation_err = per_frame_errors(result)
     spread = np.ptp(result.true_position, axis=0)
     a, b = sorted(np.argsort(spread)[-2:].tolist())
-    fig = plt.figure(figsize=(12, 5.5), layout="constrained")
-    grid = fig.add_gridspec(2, 2, width_ratios=(1, 1.3))
+    unsure = summarize_uncertainty(result)
+    fig = plt.figure(figsize=(17 if unsure else 12, 5.5), layout="constrained")
+    grid = fig.add_gridspec(2, 3 if unsure else 2, width_ratios=(1, 1.3, 1) if unsure else (1, 1.3))
     top = fig.add_subplot(grid[:, 0])
     top.plot(result.true_position[:, a], result.true_position[:, b], "k.-", ms=3, lw=0.6, label="true")
     top.plot(result.pred_position[:, a], result.pred_position[:, b], "r.", ms=3, alpha=0.6, label="predicted")
@@ -182,5 +204,21 @@ def _plot(path: Path, result: FrameResults, title: str) -> None:
         ax.set_ylabel(label)
         ax.legend(loc="upper right")
     ax.set_xlabel("frame (vertical lines: sequence changes)")
+    if unsure:
+        keep = 100 * np.asarray(unsure["sparsification_keep"])
+        for row, (key, label, err) in enumerate(
+            (
+                ("sparsification_position_m", "median translation error (m)", position_err),
+                ("sparsification_rotation_deg", "median rotation error (deg)", rotation_err),
+            )
+        ):
+            ax = fig.add_subplot(grid[row, 2])
+            ax.plot(keep, unsure[key], "o-", label="most confident first")
+            oracle = [float(np.median(np.sort(err)[: max(1, round(k / 100 * len(err)))])) for k in keep]
+            ax.plot(keep, oracle, "k:", label="oracle (by true error)")
+            ax.invert_xaxis()
+            ax.set_ylabel(label)
+            ax.legend(loc="upper right", fontsize=8)
+        ax.set_xlabel("frames kept (%), sparsification")
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -3,8 +3,10 @@
 Input uint8 RGB [H, W, 3] or [B, H, W, 3] of any size; preprocessing inside (short side resized to
 the input size, center crop, normalised with the stored image statistics). Output position
 (metres, float64, denormalised with the pose statistics), orientation_wxyz (float32, unit,
-w >= 0), grid_center (metres, float64: the center of the cell the grid head points into) and
-grid_index (int64); the batch dimension only when the input has one. With `bf16` the network
+w >= 0), grid_center (metres, float64: the center of the cell the grid head points into),
+grid_index (int64) and, for models trained with a validation split, covariance (6 x 6, float64:
+x y z in m^2, rotation about the map axes in rad^2) and confidence (float64 in [0, 1]) per frame
+(neuroloc_ros.model.uncertainty); the batch dimension only when the input has one. With `bf16` the network
 runs in bfloat16 on channels-last images while the outputs stay as above.
 """
 
@@ -19,6 +21,7 @@ from neuroloc_ros.model.grid import GridCells, GridSpec
 from neuroloc_ros.model.network import NeuroLocNet
 from neuroloc_ros.model.preprocess import preprocess
 from neuroloc_ros.model.rotation import rotation_to_quat
+from neuroloc_ros.model.uncertainty import PoseUncertainty, frame_signals
 
 
 class ExportedNeuroLoc(nn.Module):
@@ -35,6 +38,7 @@ class ExportedNeuroLoc(nn.Module):
         pose_std: Sequence[float],
         grid: GridSpec,
         bf16: bool,
+        uncertainty: dict[str, list[float]] | None = None,
     ) -> None:
         super().__init__()
         self.net = net
@@ -45,6 +49,9 @@ class ExportedNeuroLoc(nn.Module):
         self.register_buffer("pose_mean", torch.tensor(list(pose_mean), dtype=torch.float64))
         self.register_buffer("pose_std", torch.tensor(list(pose_std), dtype=torch.float64))
         self.grid = GridCells(grid)
+        self.has_uncertainty = uncertainty is not None
+        dim = net.position.in_features
+        self.uncertainty = PoseUncertainty(dim, uncertainty or {"coefficients": [1.0] * 6, "tau": [1.0, 1.0]})
 
     def forward(self, rgb: Tensor) -> dict[str, Tensor]:
         """uint8 (H, W, 3) or (B, H, W, 3) -> position, orientation_wxyz, grid_center, grid_index."""
@@ -55,7 +62,8 @@ class ExportedNeuroLoc(nn.Module):
         x = preprocess(images, self.input_size, self.image_mean, self.image_std)
         if self.bf16:
             x = x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
-        out = self.net(x)
+        features = self.net.features(x)
+        out = self.net.heads(features)
         position = out["position"].double() * self.pose_std + self.pose_mean
         grid_index, grid_center = self.grid(out["grid"].double() * self.pose_std + self.pose_mean)
         result = {
@@ -64,6 +72,13 @@ class ExportedNeuroLoc(nn.Module):
             "grid_center": grid_center,
             "grid_index": grid_index,
         }
+        if self.has_uncertainty:
+            masks = self.uncertainty.masks.to(features.dtype)
+            masked = self.net.heads((features.unsqueeze(0) * masks.unsqueeze(1)).flatten(0, 1))
+            signals = frame_signals(out, masked, self.net.rotation_kind, self.pose_std)
+            covariance, confidence = self.uncertainty(signals)
+            result["covariance"] = covariance
+            result["confidence"] = confidence
         if not batched:
             result = {k: v.squeeze(0) for k, v in result.items()}
         return result

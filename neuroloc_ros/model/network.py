@@ -55,12 +55,19 @@ class NeuroLocNet(nn.Module):
 
     def forward(self, images: Tensor) -> dict[str, Tensor]:
         """Normalised images (B, 3, S, S) -> {"position" (B, 3), "rotation" (B, 3 or 6), "grid" (B, 3)}."""
+        return self.heads(self.dropout(self.features(images)))
+
+    def features(self, images: Tensor) -> Tensor:
+        """Normalised images (B, 3, S, S) -> the feature (B, D) the heads read (before dropout)."""
         x = self.encoder(images)
         if self.hebbian is not None:
             x = self.hebbian(x, self.training or self.online_memory)
         if self.attention is not None:
             x = self.attention(x)
-        x = self.dropout(x)
+        return x
+
+    def heads(self, x: Tensor) -> dict[str, Tensor]:
+        """Features (N, D) -> the three heads' outputs (N, 3 / 3 or 6 / 3)."""
         rotation = rotation_output(self.rotation(x), self.rotation_kind)
         return {"position": self.position(x), "rotation": rotation, "grid": self.grid(x)}
 

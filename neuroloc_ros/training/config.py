@@ -19,6 +19,7 @@ use dotted keys (`model.feat_dim=256`). Every resolved config is written beside 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -255,9 +256,13 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     if not sep or not key:
         raise NeuroLocError(f"config override {text!r}: expected KEY=VALUE")
     try:
-        return key.strip(), yaml.safe_load(raw)
+        value = yaml.safe_load(raw)
     except yaml.YAMLError:
         raise NeuroLocError(f"config override {text!r}: the value is not valid YAML") from None
+    if isinstance(value, str):  # YAML 1.1 reads 5e-4 (no dot) as a string; a number is meant
+        with contextlib.suppress(ValueError):
+            value = float(value)
+    return key.strip(), value
 
 
 def load_config(path: Path | None, overrides: dict[str, Any]) -> TrainConfig:

@@ -39,9 +39,10 @@ from tqdm import tqdm
 from neuroloc_ros.checkpoint import Checkpoint, PoseStats, load_checkpoint, save_checkpoint
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.evaluation.metrics import FrameResults, summarize
+from neuroloc_ros.evaluation.metrics import FrameResults, rotation_error_vectors, summarize
 from neuroloc_ros.model import GridSpec, NeuroLocLoss, build_model, load_backbone_weights
 from neuroloc_ros.model.rotation import rotation_to_quat
+from neuroloc_ros.model.uncertainty import calibrate, dropout_masks, frame_signals
 from neuroloc_ros.training import distributed
 from neuroloc_ros.training.config import TrainConfig, validation_fraction, write_config
 from neuroloc_ros.training.precision import autocast, check_precision
@@ -209,6 +210,7 @@ class Trainer:
         self.best: float | None = None
         self.history: list[dict[str, Any]] = []
         self.validation: dict[str, Any] | None = None
+        self.uncertainty: dict[str, list[float]] | None = None
 
     # -- one step -------------------------------------------------------------------------------
 
@@ -288,21 +290,29 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> dict[str, Any] | None:
-        """Validation metrics of the current weights (None without validation frames)."""
+        """Validation metrics of the current weights (None without validation frames).
+
+        Also fits the per-frame uncertainty calibration on the same frames (self.uncertainty).
+        """
         if self.val_images is None:
             return None
         loader = DataLoader(self.val_images, batch_size=self.cfg.batch_size, shuffle=False)
         self.net.eval()
-        out: dict[str, list[Tensor]] = {"position": [], "rotation": [], "grid": []}
+        out: dict[str, list[Tensor]] = {"position": [], "rotation": [], "grid": [], "signals": []}
+        masks = dropout_masks(self.cfg.model.feat_dim).to(self.ctx.device)
+        std = torch.tensor(self.stats.std, device=self.ctx.device)
         for images, _ in loader:
             with autocast(self.cfg.precision, self.ctx.device):
-                pred = self.net(self.prepare(images, train=False))
-            for k, chunks in out.items():
-                chunks.append(pred[k].float().cpu())
+                x = self.net.features(self.prepare(images, train=False))
+                pred = self.net.heads(x)
+                masked = self.net.heads((x.unsqueeze(0) * masks.unsqueeze(1).to(x.dtype)).flatten(0, 1))
+            out["signals"].append(frame_signals(pred, masked, self.cfg.model.rotation, std).cpu())
+            for k in ("position", "rotation", "grid"):
+                out[k].append(pred[k].float().cpu())
         self.net.train()
-        mean, std = np.asarray(self.stats.mean), np.asarray(self.stats.std)
-        position = torch.cat(out["position"]).double().numpy() * std + mean
-        grid_position = torch.cat(out["grid"]).double().numpy() * std + mean
+        mean, std_np = np.asarray(self.stats.mean), np.asarray(self.stats.std)
+        position = torch.cat(out["position"]).double().numpy() * std_np + mean
+        grid_position = torch.cat(out["grid"]).double().numpy() * std_np + mean
         orientation = rotation_to_quat(torch.cat(out["rotation"]), self.cfg.model.rotation).double().numpy()
         dataset, idx = self.val_images.dataset, self.val_images.indices
         true_position = dataset.positions()[idx]
@@ -315,6 +325,11 @@ class Trainer:
             pred_orientation=orientation,
             true_grid_index=self.grid.index(true_position),
             pred_grid_index=self.grid.index(grid_position),
+        )
+        self.uncertainty = calibrate(
+            torch.cat(out["signals"]),
+            torch.from_numpy(position - true_position),
+            torch.from_numpy(rotation_error_vectors(frames.true_orientation, frames.pred_orientation)),
         )
         summary = summarize(frames)
         return {k: summary[k] for k in VALIDATION_KEYS}
@@ -331,6 +346,7 @@ class Trainer:
             normalization={"mean": list(self.cfg.image_mean), "std": list(self.cfg.image_std)},
             dataset=self.dataset_info,
             validation=self.validation,
+            uncertainty=self.uncertainty,
             train_state={
                 "epoch": epochs_done,
                 "step": self.step_count,
@@ -359,6 +375,7 @@ class Trainer:
         self.best = state["best"]
         self.history = list(state["history"])
         self.validation = ckpt.validation
+        self.uncertainty = ckpt.uncertainty
 
     def fit(self) -> TrainResult:
         """Train from start_epoch to cfg.epochs; returns where the checkpoints are."""
