@@ -523,3 +523,42 @@ def test_without_autostart_a_lifecycle_manager_drives_it(ros_domain, tiny_model,
         output = stop_node(proc)
     assert proc.returncode == 0, output
     assert "Traceback" not in output
+
+
+@pytest.fixture(scope="module")
+def calibrated_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A model file with an uncertainty calibration (random weights, arbitrary coefficients)."""
+    import torch
+
+    from neuroloc_ros.checkpoint import Checkpoint, PoseStats
+    from neuroloc_ros.export import export_checkpoint, untrained_grid
+    from neuroloc_ros.model import ModelConfig, build_model
+
+    cfg = ModelConfig(variant="neuroloc", backbone="resnet18", feat_dim=64, input_size=64)
+    torch.manual_seed(2)
+    ckpt = Checkpoint(
+        model_config=cfg.to_dict(),
+        state_dict=build_model(cfg).state_dict(),
+        pose_stats=PoseStats((1.0, 2.0, 0.5), (2.0, 2.0, 0.5)),
+        grid=untrained_grid().to_dict(),
+        uncertainty={"coefficients": [3.0, 2.0, 0.05, 3.0, 0.1, 0.02], "tau": [0.2, 0.05]},
+    )
+    return export_checkpoint(ckpt, tmp_path_factory.mktemp("calibrated") / "calibrated.pt")
+
+
+def test_a_calibrated_model_publishes_each_frames_own_covariance(raw_input, tiny_model, calibrated_model):
+    probe = raw_input
+    calibrated = Localizer(calibrated_model)
+    try:
+        assert probe.set(model_path=str(calibrated_model))[0].successful
+        published = []
+        for seed in (60, 61):
+            rgb = scene(seed)
+            key = key_of(probe.pose_for(image_msg(rgb)))
+            wait_until(lambda key=key: key in probe.covs, what="covariance")
+            cov = np.reshape(probe.covs[key].pose.covariance, (6, 6))
+            np.testing.assert_allclose(cov, calibrated.predict(rgb).covariance[0], rtol=1e-6)
+            published.append(cov)
+        assert not np.allclose(published[0], published[1])  # per frame, not one constant
+    finally:
+        assert probe.set(model_path=str(tiny_model))[0].successful
