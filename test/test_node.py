@@ -541,7 +541,7 @@ def calibrated_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
         state_dict=build_model(cfg).state_dict(),
         pose_stats=PoseStats((1.0, 2.0, 0.5), (2.0, 2.0, 0.5)),
         grid=untrained_grid().to_dict(),
-        uncertainty={"coefficients": [3.0, 2.0, 0.05, 3.0, 0.1, 0.02], "tau": [0.2, 0.05]},
+        uncertainty={"coefficients": [30.0, 0.05, 30.0, 0.02], "tau": [0.2, 0.05]},
     )
     return export_checkpoint(ckpt, tmp_path_factory.mktemp("calibrated") / "calibrated.pt")
 

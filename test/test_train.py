@@ -256,14 +256,19 @@ def test_a_number_without_a_dot_is_a_number_on_the_command_line():
     assert load_config(None, dict([parse_assignment("lr=1e-3")])).lr == 1e-3
 
 
-def test_the_checkpoint_carries_an_uncertainty_calibration_that_the_export_serves(
-    straight_run: Path, tmp_path: Path
-):
+def test_calibrate_adds_an_uncertainty_calibration_that_the_export_serves(straight_run: Path, tmp_path: Path):
     from neuroloc_ros.export import export_checkpoint, read_metadata
     from neuroloc_ros.inference import Localizer
 
-    ckpt = load_checkpoint(straight_run / "last.pt")
-    assert len(ckpt.uncertainty["coefficients"]) == 6
+    assert load_checkpoint(straight_run / "last.pt").uncertainty is None  # opt-in
+    calibrated = tmp_path / "calibrated.pt"
+    scene = load_checkpoint(straight_run / "last.pt").dataset["root"]
+    assert (
+        main(["calibrate", str(straight_run / "last.pt"), "7scenes", scene, "-o", str(calibrated), "--quiet"])
+        == 0
+    )
+    ckpt = load_checkpoint(calibrated)
+    assert len(ckpt.uncertainty["coefficients"]) == 4
     assert all(c > 0 for c in ckpt.uncertainty["coefficients"])
     rgb = np.random.default_rng(0).integers(0, 256, (3, 60, 80, 3), dtype=np.uint8)
     for precision in ("fp32", "bf16"):

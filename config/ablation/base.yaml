@@ -1,4 +1,4 @@
-# The ablation recipe (README "Accuracy check"): the demo's recipe (config/demo.yaml) at a budget
+# The ablation recipe (README "Accuracy check"): the demo's recipe (config/demo.yaml), 60 epochs instead of 100, a budget
 # that fits 12 runs (4 variants x 3 seeds) on a 2-core CPU; the variant and seed come from the flags:
 #   neuroloc synth out/ablation/scene --seed 5 --frames 150 --size 160x120 --train-sequences 4
 #   OMP_NUM_THREADS=1 neuroloc train 7scenes out/ablation/scene --config config/ablation/base.yaml \
@@ -13,7 +13,7 @@ model:
   input_size: 96
   dropout: 0.2
   rotation: r6d
-epochs: 40
+epochs: 60
 batch_size: 32
 lr: 1.0e-3
 weight_decay: 0.0

@@ -51,7 +51,7 @@ class ExportedNeuroLoc(nn.Module):
         self.grid = GridCells(grid)
         self.has_uncertainty = uncertainty is not None
         dim = net.position.in_features
-        self.uncertainty = PoseUncertainty(dim, uncertainty or {"coefficients": [1.0] * 6, "tau": [1.0, 1.0]})
+        self.uncertainty = PoseUncertainty(dim, uncertainty or {"coefficients": [1.0] * 4, "tau": [1.0, 1.0]})
 
     def forward(self, rgb: Tensor) -> dict[str, Tensor]:
         """uint8 (H, W, 3) or (B, H, W, 3) -> position, orientation_wxyz, grid_center, grid_index."""

@@ -4,16 +4,19 @@ The network knows more than one constant per model. Per frame, in metres and rad
 
 - `spread_p`: RMS distance of the positions that the heads give under K fixed dropout masks of the
   feature (drawn once, so a frame always gets the same answer) from the unmasked position;
-- `spread_r`: RMS angle between those K rotations and the unmasked rotation;
-- `grid_gap`: the distance between the position head and the grid-centre head, two regressions of
-  one position that disagree where the network is unsure.
+- `spread_r`: RMS angle between those K rotations and the unmasked rotation.
+
+(The distance between the position head and the grid-centre head was tried as a third signal and
+dropped: the grid head regresses quantised cell centres, so the gap measures the distance to the
+nearest centre more than the error; on the demo's test pass it ranked frames backwards, Spearman
+-0.50 with the position error. docs/uncertainty.md has the measurements.)
 
 The encoder runs once; only the three linear heads run K more times, so this costs almost nothing.
 Calibration (`calibrate`, on the validation frames at training time) fits, by Gaussian maximum
 likelihood of the per-axis errors,
 
-    sigma_p^2 = (a_p spread_p)^2 + (b_p grid_gap)^2 + c_p^2      (m, per axis)
-    sigma_r^2 = (a_r spread_r)^2 + (b_r grid_gap)^2 + c_r^2      (rad, per axis)
+    sigma_p^2 = (a_p spread_p)^2 + c_p^2      (m, per axis)
+    sigma_r^2 = (a_r spread_r)^2 + c_r^2      (rad, per axis)
 
 The covariance is diag(sigma_p^2 x 3, sigma_r^2 x 3) (position in the map frame, rotation about
 the map axes, as ROS orders it) and the confidence is 1 / (1 + sigma_p / tau_p + sigma_r / tau_r)
@@ -28,6 +31,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.model.rotation import rotation_to_quat
 
 PASSES = 8
@@ -52,7 +56,7 @@ def quat_angle(a: Tensor, b: Tensor) -> Tensor:
 def frame_signals(
     main: dict[str, Tensor], masked: dict[str, Tensor], rotation_kind: str, pose_std: Tensor
 ) -> Tensor:
-    """(spread_p, spread_r, grid_gap) per frame (B, 3).
+    """(spread_p, spread_r) per frame (B, 2).
 
     From the unmasked heads (B, .) and the K masked passes (K * B, ., ordered pass-major).
     """
@@ -64,16 +68,15 @@ def frame_signals(
     q = rotation_to_quat(main["rotation"].float(), rotation_kind)
     q_passes = rotation_to_quat(masked["rotation"].float(), rotation_kind).reshape(-1, batch, 4)
     spread_r = (quat_angle(q_passes, q.unsqueeze(0)) ** 2).mean(0).sqrt()
-    grid_gap = torch.linalg.vector_norm((main["grid"].float() - main["position"].float()) * std, dim=-1)
-    return torch.stack([spread_p, spread_r, grid_gap], dim=-1)
+    return torch.stack([spread_p, spread_r], dim=-1)
 
 
 def calibrated_sigmas(signals: Tensor, coefficients: Tensor) -> Tensor:
-    """(sigma_p, sigma_r) per frame (B, 2) from the signals (B, 3) and (a_p, b_p, c_p, a_r, b_r, c_r)."""
-    a_p, b_p, c_p, a_r, b_r, c_r = coefficients.unbind(0)
-    spread_p, spread_r, gap = signals.unbind(-1)
-    sigma_p = ((a_p * spread_p) ** 2 + (b_p * gap) ** 2 + c_p**2).sqrt()
-    sigma_r = ((a_r * spread_r) ** 2 + (b_r * gap) ** 2 + c_r**2).sqrt()
+    """(sigma_p, sigma_r) per frame (B, 2) from the signals (B, 2) and (a_p, c_p, a_r, c_r)."""
+    a_p, c_p, a_r, c_r = coefficients.unbind(0)
+    spread_p, spread_r = signals.unbind(-1)
+    sigma_p = ((a_p * spread_p) ** 2 + c_p**2).sqrt()
+    sigma_r = ((a_r * spread_r) ** 2 + c_r**2).sqrt()
     return torch.stack([sigma_p, sigma_r], dim=-1)
 
 
@@ -82,12 +85,14 @@ class PoseUncertainty(nn.Module):
 
     def __init__(self, dim: int, calibration: dict[str, list[float]]) -> None:
         super().__init__()
+        if len(calibration.get("coefficients", [])) != 4 or len(calibration.get("tau", [])) != 2:
+            raise NeuroLocError("uncertainty calibration: needs 4 coefficients and 2 tau values")
         self.register_buffer("masks", dropout_masks(dim))
         self.register_buffer("coefficients", torch.tensor(calibration["coefficients"], dtype=torch.float64))
         self.register_buffer("tau", torch.tensor(calibration["tau"], dtype=torch.float64))
 
     def forward(self, signals: Tensor) -> tuple[Tensor, Tensor]:
-        """Signals (B, 3) -> (covariance (B, 6, 6) float64, confidence (B,) float64)."""
+        """Signals (B, 2) -> (covariance (B, 6, 6) float64, confidence (B,) float64)."""
         sigmas = calibrated_sigmas(signals.double(), self.coefficients)
         variances = (sigmas**2).repeat_interleave(3, dim=-1)
         confidence = 1.0 / (1.0 + sigmas[:, 0] / self.tau[0] + sigmas[:, 1] / self.tau[1])
@@ -95,15 +100,15 @@ class PoseUncertainty(nn.Module):
 
 
 def calibrate(signals: Tensor, position_err: Tensor, rotation_err: Tensor) -> dict[str, list[float]]:
-    """Fit the six coefficients on validation frames: signals (N, 3), per-axis errors (N, 3) m / rad.
+    """Fit the four coefficients on validation frames: signals (N, 2), per-axis errors (N, 3) m / rad.
 
     Maximum likelihood of e ~ N(0, sigma^2 I) per frame, coefficients kept positive (fitted in logs).
-    Returns {"coefficients": [6], "tau": [median position error m, median rotation error rad]}.
+    Returns {"coefficients": [4], "tau": [median position error m, median rotation error rad]}.
     """
     signals, position_err, rotation_err = signals.double(), position_err.double(), rotation_err.double()
     rms_p = float(position_err.pow(2).mean().sqrt().clamp_min(1e-6))
     rms_r = float(rotation_err.pow(2).mean().sqrt().clamp_min(1e-6))
-    start = [1.0, 0.5, rms_p / 2, 1.0, 0.5 * rms_r / max(rms_p, 1e-6), rms_r / 2]
+    start = [1.0, rms_p / 2, 1.0, rms_r / 2]
     logs = torch.tensor([math.log(max(v, 1e-9)) for v in start], dtype=torch.float64, requires_grad=True)
     squared = torch.stack([position_err.pow(2).sum(-1), rotation_err.pow(2).sum(-1)], dim=-1)
     optimizer = torch.optim.LBFGS([logs], max_iter=200, line_search_fn="strong_wolfe")

@@ -72,6 +72,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(func=_cmd_train)
+    calibrate = subparsers.add_parser(
+        "calibrate",
+        help="fit a checkpoint's per-frame uncertainty on its validation frames again",
+        description="Rebuild the validation frames of CHECKPOINT's run (its config's `validation`, on "
+        "the dataset given here), re-measure the validation errors and fit the uncertainty calibration; "
+        "write the checkpoint with both to --output (for checkpoints trained without a calibration).",
+    )
+    calibrate.add_argument("checkpoint", type=Path, metavar="CHECKPOINT")
+    add_dataset_arguments(calibrate)
+    calibrate.add_argument("-o", "--output", type=Path, required=True, help="checkpoint to write")
+    calibrate.add_argument("--quiet", action="store_true", help="no progress bars")
+    calibrate.set_defaults(func=_cmd_calibrate)
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -110,4 +122,36 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "val_median_rotation_deg": last.get("val_median_rotation_deg"),
         }
         print(json.dumps(summary))
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from neuroloc_ros.checkpoint import load_checkpoint, save_checkpoint
+    from neuroloc_ros.data import dataset_from_args
+    from neuroloc_ros.training.config import TrainConfig
+    from neuroloc_ros.training.trainer import Trainer
+
+    ckpt = load_checkpoint(args.checkpoint)
+    config = (ckpt.train_state or {}).get("config")
+    if not isinstance(config, dict):
+        raise NeuroLocError(
+            f"{args.checkpoint}: has no training config to rebuild its validation frames from"
+        )
+    cfg = TrainConfig.from_dict(config, source=str(args.checkpoint))
+    if cfg.validation == "none":
+        raise NeuroLocError(f"{args.checkpoint}: was trained with validation 'none'; nothing to calibrate on")
+    test_set = dataset_from_args(args, "test") if cfg.validation == "test" else None
+    trainer = Trainer(
+        cfg, dataset_from_args(args, "train"), test_set, args.output.parent, progress=not args.quiet
+    )
+    try:
+        trainer.net.load_state_dict(ckpt.state_dict)
+        validation = trainer.validate(calibrate_uncertainty=True)
+    finally:
+        trainer.close()
+    ckpt.validation, ckpt.uncertainty = validation, trainer.uncertainty
+    save_checkpoint(args.output, ckpt)
+    print(
+        json.dumps({"output": str(args.output), "validation": validation, "uncertainty": trainer.uncertainty})
+    )
     return 0

@@ -51,6 +51,9 @@ class TrainConfig:
     'tail:F' (the default: the last fraction F of each training sequence, held out from training),
     'test' (the dataset's test split, as AtLoc/MapNet do: then best.pt is chosen on test frames and
     flatters every number measured on them) or 'none'.
+    uncertainty: fit the per-frame uncertainty calibration on the validation frames (experimental:
+    the exported file then outputs a covariance and a confidence per frame; docs/uncertainty.md
+    says how well they rank frames, which is not well yet).
     train_crop: 'random' (the paper's: a random crop of the resized image) or 'center' (the crop
     the exported model takes). An off-centre crop looks like a turned camera with the same label,
     so random crops blur rotation and position by up to atan(crop offset / focal length).
@@ -88,6 +91,7 @@ class TrainConfig:
     validation: str = "tail:0.1"
     device: str = "auto"
     precision: str = "fp32"
+    uncertainty: bool = False
     position_scale: str = "axis"
     train_crop: str = "random"
     schedule: str = "constant"
@@ -181,6 +185,7 @@ _FIELD_TYPES: dict[str, tuple[type, bool, int]] = {
     "validation": (str, False, 0),
     "device": (str, False, 0),
     "precision": (str, False, 0),
+    "uncertainty": (bool, False, 0),
     "position_scale": (str, False, 0),
     "train_crop": (str, False, 0),
     "schedule": (str, False, 0),

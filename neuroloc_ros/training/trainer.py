@@ -289,10 +289,11 @@ class Trainer:
         return {**means, "images_per_s": images_seen * self.ctx.world_size / seconds, "seconds": seconds}
 
     @torch.no_grad()
-    def validate(self) -> dict[str, Any] | None:
+    def validate(self, calibrate_uncertainty: bool | None = None) -> dict[str, Any] | None:
         """Validation metrics of the current weights (None without validation frames).
 
-        Also fits the per-frame uncertainty calibration on the same frames (self.uncertainty).
+        With the config's `uncertainty` (or calibrate_uncertainty=True) it also fits the per-frame
+        uncertainty calibration on the same frames (self.uncertainty).
         """
         if self.val_images is None:
             return None
@@ -326,11 +327,12 @@ class Trainer:
             true_grid_index=self.grid.index(true_position),
             pred_grid_index=self.grid.index(grid_position),
         )
-        self.uncertainty = calibrate(
-            torch.cat(out["signals"]),
-            torch.from_numpy(position - true_position),
-            torch.from_numpy(rotation_error_vectors(frames.true_orientation, frames.pred_orientation)),
-        )
+        if self.cfg.uncertainty if calibrate_uncertainty is None else calibrate_uncertainty:
+            self.uncertainty = calibrate(
+                torch.cat(out["signals"]),
+                torch.from_numpy(position - true_position),
+                torch.from_numpy(rotation_error_vectors(frames.true_orientation, frames.pred_orientation)),
+            )
         summary = summarize(frames)
         return {k: summary[k] for k in VALIDATION_KEYS}
 
