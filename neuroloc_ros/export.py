@@ -30,7 +30,10 @@ if TYPE_CHECKING:  # torch is imported where it is used, so `neuroloc --help` an
 FORMAT = "neuroloc_ros/torchscript/1"
 METADATA_FILE = "metadata.json"
 PRECISIONS = ("fp32", "bf16")
-UNTRAINED_BOX = ((-5.0, -5.0, -1.0), (5.0, 5.0, 1.0))
+UNTRAINED_BOX = ((-5.3, -5.3, -1.3), (4.7, 4.7, 0.7))
+"""10 x 10 x 2 m about the origin, shifted by 0.3 m so that no boundary of its 40 cells (5 x 8 x 1) passes
+through the origin, where an untrained network's positions fall (a boundary there would make the
+grid index flip with rounding)."""
 
 
 def weights_sha256(module: nn.Module) -> str:
@@ -168,7 +171,7 @@ def export_checkpoint(
 
 
 def untrained_grid() -> GridSpec:
-    """A 10 x 10 x 2 m box around the origin in about 40 cells, for models without a dataset."""
+    """A 10 x 10 x 2 m box around the origin in 40 cells, for models without a dataset."""
     from neuroloc_ros.model.grid import GridSpec
 
     return GridSpec.from_positions(UNTRAINED_BOX, cells=40, margin=0.0)
