@@ -325,7 +325,7 @@ def bag_eval(
     """Stream the bag through the model; write the report and the prediction bag into `out`."""
     from tqdm import tqdm
 
-    from neuroloc_ros.inference import Localizer
+    from neuroloc_ros.inference import Localizer, uncertainty_columns
     from neuroloc_ros.model.grid import GridSpec
 
     if batch_size < 1:
@@ -341,12 +341,15 @@ def bag_eval(
     out.mkdir(parents=True, exist_ok=True)
     writer = PredictionBag(out / PREDICTION_BAG, gt, rosbag_io.bag_topics(bag)[gt.topic] if gt else None)
     predictions = Predictions()
+    uncertainty: dict[str, list[float]] = {}
     bar = tqdm(total=total, desc="bag-eval", unit="img", file=sys.stderr, disable=not progress)
     started = time.perf_counter()
     stream = ImageStream(bag, image_topic, batch_size)
     try:
         for batch in prefetch(stream):
             pred = localizer.predict(batch.rgb)
+            for key, values in uncertainty_columns(pred).items():
+                uncertainty.setdefault(key, []).extend(values.tolist())
             for i, (bag_time, stamp) in enumerate(zip(batch.bag_times_ns, batch.stamps_ns, strict=True)):
                 position, orientation = pred.position[i], pred.orientation_wxyz[i]
                 predictions.add(bag_time, stamp, position, orientation, pred.grid_index[i])
@@ -379,6 +382,7 @@ def bag_eval(
         meta=meta,
         max_gap_ns=round(max_gap_ms * 1e6),
         print_table=print_table,
+        extra={k: np.asarray(v) for k, v in uncertainty.items()},
     )
     return BagEvalResult(summary, len(predictions), seconds, writer.path, damage)
 

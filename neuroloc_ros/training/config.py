@@ -113,23 +113,17 @@ class TrainConfig:
         if len(self.image_mean) != 3 or len(self.image_std) != 3 or min(self.image_std) <= 0:
             raise NeuroLocError("train config: image_mean and image_std need 3 values, std > 0")
         validation_fraction(self.validation)
-        if self.precision not in PRECISIONS:
-            raise NeuroLocError(
-                f"train config: precision {self.precision!r} is not one of {', '.join(PRECISIONS)}"
-            )
-        if self.position_scale not in POSITION_SCALES:
-            raise NeuroLocError(
-                f"train config: position_scale {self.position_scale!r} is not one of "
-                f"{', '.join(POSITION_SCALES)}"
-            )
-        if self.train_crop not in TRAIN_CROPS:
-            raise NeuroLocError(
-                f"train config: train_crop {self.train_crop!r} is not one of {', '.join(TRAIN_CROPS)}"
-            )
-        if self.schedule not in SCHEDULES:
-            raise NeuroLocError(
-                f"train config: schedule {self.schedule!r} is not one of {', '.join(SCHEDULES)}"
-            )
+        choices = {
+            "precision": PRECISIONS,
+            "position_scale": POSITION_SCALES,
+            "train_crop": TRAIN_CROPS,
+            "schedule": SCHEDULES,
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise NeuroLocError(
+                    f"train config: {name} {getattr(self, name)!r} is not one of {', '.join(allowed)}"
+                )
         if not 0.0 <= self.warmup_epochs < self.epochs:
             raise NeuroLocError(
                 f"train config: warmup_epochs = {self.warmup_epochs} must be in [0, epochs = {self.epochs})"
