@@ -186,7 +186,10 @@ def main() -> None:
         neuroloc("synth", str(scene), *SCENE)
     runs = [(v, s) for s in args.seeds for v in args.variants]
     with ThreadPoolExecutor(args.jobs) as pool:
-        list(pool.map(lambda vs: run_one(args.out, args.config, *vs), runs))
+        futures = {vs: pool.submit(run_one, args.out, args.config, *vs) for vs in runs}
+    failed = [f"{v} seed {s}: {f.exception()}" for (v, s), f in futures.items() if f.exception()]
+    if failed:
+        sys.exit("ablation: runs failed (their logs are in OUT/VARIANT-SEED/):\n" + "\n".join(failed))
     rows = aggregate(args.out, args.variants, args.seeds)
     (args.out / "ablation.json").write_text(json.dumps(rows, indent=2))
     with (args.out / "ablation.csv").open("w", newline="") as handle:
