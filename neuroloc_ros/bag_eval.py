@@ -325,7 +325,7 @@ def bag_eval(
     """Stream the bag through the model; write the report and the prediction bag into `out`."""
     from tqdm import tqdm
 
-    from neuroloc_ros.inference import Localizer, uncertainty_columns
+    from neuroloc_ros.inference import Localizer, NonFiniteOutputError, uncertainty_columns
     from neuroloc_ros.model.grid import GridSpec
 
     if batch_size < 1:
@@ -347,7 +347,13 @@ def bag_eval(
     stream = ImageStream(bag, image_topic, batch_size)
     try:
         for batch in prefetch(stream):
-            pred = localizer.predict(batch.rgb)
+            try:
+                pred = localizer.predict(batch.rgb)
+            except NonFiniteOutputError as exc:
+                stamp = batch.stamps_ns[exc.frames[0]]
+                raise NeuroLocError(
+                    f"{model}: non-finite pose for the image stamped {stamp} ns; refusing to report"
+                ) from None
             for key, values in uncertainty_columns(pred).items():
                 uncertainty.setdefault(key, []).extend(values.tolist())
             for i, (bag_time, stamp) in enumerate(zip(batch.bag_times_ns, batch.stamps_ns, strict=True)):

@@ -11,7 +11,15 @@ import numpy as np
 import torch
 
 from neuroloc_ros.errors import NeuroLocError, first_line
-from neuroloc_ros.export import read_metadata
+from neuroloc_ros.export import read_metadata, weights_sha256
+
+
+class NonFiniteOutputError(NeuroLocError):
+    """The model gave a NaN or infinite output; `frames` are the batch indices (never published)."""
+
+    def __init__(self, message: str, frames: list[int]) -> None:
+        super().__init__(message)
+        self.frames = frames
 
 
 @dataclass(frozen=True)
@@ -68,6 +76,11 @@ class Localizer:
                 f"{self.path}: cannot load the model on {device} ({first_line(exc)})"
             ) from None
         self.module.eval()
+        expected = self.metadata.get("weights_sha256")
+        if expected is not None and weights_sha256(self.module.net) != expected:
+            raise NeuroLocError(
+                f"{self.path}: the weights do not match the sha256 in its metadata (a corrupted file?)"
+            )
 
     def report_meta(self) -> dict[str, Any]:
         """`model_meta` of this model."""
@@ -97,7 +110,7 @@ class Localizer:
             raise NeuroLocError(
                 f"{self.path}: cannot serve {width}x{height} RGB images ({first_line(exc)})"
             ) from None
-        return Prediction(
+        prediction = Prediction(
             position=out["position"].cpu().numpy().astype(np.float64),
             orientation_wxyz=out["orientation_wxyz"].cpu().numpy().astype(np.float64),
             grid_center=out["grid_center"].cpu().numpy().astype(np.float64),
@@ -105,6 +118,12 @@ class Localizer:
             covariance=out["covariance"].cpu().numpy().astype(np.float64) if "covariance" in out else None,
             confidence=out["confidence"].cpu().numpy().astype(np.float64) if "confidence" in out else None,
         )
+        bad = non_finite_frames(prediction)
+        if bad:
+            raise NonFiniteOutputError(
+                f"{self.path.name}: non-finite pose for image {bad[0]} of the batch", bad
+            )
+        return prediction
 
 
 def uncertainty_columns(pred: Prediction) -> dict[str, np.ndarray]:
@@ -117,3 +136,13 @@ def uncertainty_columns(pred: Prediction) -> dict[str, np.ndarray]:
         "sigma_rotation_deg": np.degrees(np.sqrt(variances[:, 3:].mean(axis=1))),
         "confidence": pred.confidence,
     }
+
+
+def non_finite_frames(pred: Prediction) -> list[int]:
+    """Batch indices whose pose (or covariance, confidence) is not finite."""
+    ok = np.isfinite(pred.position).all(axis=1) & np.isfinite(pred.orientation_wxyz).all(axis=1)
+    if pred.covariance is not None:
+        ok &= np.isfinite(pred.covariance).all(axis=(1, 2))
+    if pred.confidence is not None:
+        ok &= np.isfinite(pred.confidence)
+    return np.flatnonzero(~ok).tolist()

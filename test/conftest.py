@@ -69,3 +69,30 @@ def synth_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("synth_scene") / "scene"
     generate(SynthConfig(seed=3, frames=12, width=80, height=60), out, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """tiny_model saved again with damaged weights: "flipped" (one weight changed, the metadata's
+    sha256 left as it was) and "nan" (a NaN bias, the sha256 updated to match)."""
+    import json
+
+    import torch
+
+    from neuroloc_ros.export import METADATA_FILE, read_metadata, weights_sha256
+
+    folder = tmp_path_factory.mktemp("damaged")
+    out = {}
+    for name, fix_sha in (("flipped", False), ("nan", True)):
+        module = torch.jit.load(str(tiny_model))
+        with torch.no_grad():
+            if name == "flipped":
+                module.net.position.weight[0, 0] += 1.0
+            else:
+                module.net.position.bias.fill_(float("nan"))
+        metadata = read_metadata(tiny_model)
+        if fix_sha:
+            metadata["weights_sha256"] = weights_sha256(module.net)
+        out[name] = folder / f"{name}.pt"
+        torch.jit.save(module, str(out[name]), _extra_files={METADATA_FILE: json.dumps(metadata)})
+    return out

@@ -83,3 +83,27 @@ def test_bad_model_files_name_the_file_and_problem(tmp_path, tiny_model):
         with pytest.raises(NeuroLocError) as info:
             Localizer(path)
         assert str(info.value).startswith(f"{path}: {problem}"), str(info.value)
+
+
+def test_weights_that_do_not_match_their_sha256_are_refused_in_one_line(damaged_models):
+    with pytest.raises(NeuroLocError, match=r"flipped\.pt: the weights do not match the sha256"):
+        Localizer(damaged_models["flipped"])
+
+
+def test_a_nan_pose_is_never_returned_and_eval_names_the_frame(damaged_models, tmp_path, synth_scene, capsys):
+    from neuroloc_ros.cli import main
+    from neuroloc_ros.inference import NonFiniteOutputError
+
+    nan_model = damaged_models["nan"]
+    with pytest.raises(NonFiniteOutputError, match="non-finite pose for image 0") as caught:
+        Localizer(nan_model).predict(rgb(2, 40, 50, 3))
+    assert caught.value.frames == [0, 1]
+    assert (
+        main(["eval", str(nan_model), "7scenes", str(synth_scene), "--quiet", "--out", str(tmp_path / "e")])
+        == 2
+    )
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "non-finite pose for frame" in err
+    assert "frame-000000.color.png" in err
+    assert not (tmp_path / "e" / "report.json").exists()

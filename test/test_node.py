@@ -478,13 +478,17 @@ def test_flood_of_100_hz_is_served_by_dropping(raw_input):
     assert int(idle["received"]) == handled
 
 
-def test_start_up_failures_end_in_one_line_and_a_non_zero_exit(ros_domain, tiny_model, tmp_path):
+def test_start_up_failures_end_in_one_line_and_a_non_zero_exit(
+    ros_domain, tiny_model, damaged_models, tmp_path
+):
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"PK\x03\x04 not really a zip file")
     cases = [
         ([f"model_path:={tmp_path / 'missing.pt'}"], [str(tmp_path / "missing.pt"), "no such model file"]),
         ([f"model_path:={corrupt}"], [str(corrupt), "corrupt"]),
         ([f"model_path:={tiny_model}", "device:=gpu"], ["device 'gpu' is not one of cpu, cuda, auto"]),
+        ([f"model_path:={damaged_models['flipped']}"], ["flipped.pt", "do not match the sha256"]),
+        ([f"model_path:={damaged_models['nan']}"], ["nan.pt", "non-finite pose"]),
     ]
     # Started together: each process spends most of its life importing torch.
     procs = [start_node(*(a for value in values for a in ("-p", value))) for values, _ in cases]

@@ -16,9 +16,10 @@ import numpy as np
 from tqdm import tqdm
 
 from neuroloc_ros.data import PoseDataset
+from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.evaluation.baselines import Retrieval, mean_pose, thumbnail, thumbnails
 from neuroloc_ros.evaluation.metrics import FrameResults
-from neuroloc_ros.inference import Localizer, uncertainty_columns
+from neuroloc_ros.inference import Localizer, NonFiniteOutputError, uncertainty_columns
 from neuroloc_ros.model.grid import GridSpec
 
 MEAN_POSE = "mean pose"
@@ -83,7 +84,13 @@ def evaluate(
             if image.shape != images[0].shape:
                 break
             images.append(image)
-        pred = localizer.predict(np.stack(images))
+        try:
+            pred = localizer.predict(np.stack(images))
+        except NonFiniteOutputError as exc:
+            frame = test_set.frames[start + exc.frames[0]]
+            raise NeuroLocError(
+                f"{model}: non-finite pose for frame {frame.image}; refusing to report"
+            ) from None
         stop = start + len(images)
         position[start:stop] = pred.position
         orientation[start:stop] = pred.orientation_wxyz
