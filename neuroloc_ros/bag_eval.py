@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from neuroloc_ros import rosbag_io
+from neuroloc_ros.argtypes import positive_float
 from neuroloc_ros.data.matching import match_poses
 from neuroloc_ros.errors import NeuroLocError
 
@@ -406,7 +407,10 @@ def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"ground-truth pose topic (default {DEFAULT_GT_TOPIC} if present, else metrics are skipped)",
     )
     parser.add_argument(
-        "--max-gap-ms", type=float, default=50.0, help="ground truth match window per side (%(default)s ms)"
+        "--max-gap-ms",
+        type=positive_float,
+        default=50.0,
+        help="ground truth match window per side (%(default)s ms)",
     )
 
 

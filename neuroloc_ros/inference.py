@@ -12,6 +12,7 @@ import torch
 
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.export import read_metadata, weights_sha256
+from neuroloc_ros.model.grid import GridSpec
 
 
 class NonFiniteOutputError(NeuroLocError):
@@ -65,7 +66,14 @@ class Localizer:
         self.path = Path(path)
         self.metadata: dict[str, Any] = read_metadata(self.path)
         self.sha256 = file_sha256(self.path)
-        self.input_size = int(self.metadata["input_size"])
+        size = self.metadata.get("input_size")
+        if isinstance(size, bool) or not isinstance(size, int) or size < 32:
+            raise NeuroLocError(f"{self.path}: metadata input_size {size!r} is not an integer >= 32")
+        self.input_size = size
+        try:
+            self.grid = GridSpec.from_dict(self.metadata.get("grid") or {})
+        except NeuroLocError as exc:
+            raise NeuroLocError(f"{self.path}: metadata {exc}") from None
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         try:
@@ -76,6 +84,8 @@ class Localizer:
                 f"{self.path}: cannot load the model on {device} ({first_line(exc)})"
             ) from None
         self.module.eval()
+        if not all(hasattr(self.module, name) for name in ("net", "set_online_memory")):
+            raise NeuroLocError(f"{self.path}: not a NeuroLoc module (no net or set_online_memory)")
         expected = self.metadata.get("weights_sha256")
         if expected is not None and weights_sha256(self.module.net) != expected:
             raise NeuroLocError(

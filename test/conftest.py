@@ -73,8 +73,9 @@ def synth_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """tiny_model saved again with damaged weights: "flipped" (one weight changed, the metadata's
-    sha256 left as it was) and "nan" (a NaN bias, the sha256 updated to match)."""
+    """tiny_model saved again, damaged: "flipped" (one weight changed, the metadata's sha256 left as
+    it was), "nan" (a NaN bias, the sha256 updated to match), "no_input_size" (metadata without
+    input_size) and "linear" (a scripted nn.Linear carrying tiny_model's metadata)."""
     import json
 
     import torch
@@ -95,4 +96,12 @@ def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -
             metadata["weights_sha256"] = weights_sha256(module.net)
         out[name] = folder / f"{name}.pt"
         torch.jit.save(module, str(out[name]), _extra_files={METADATA_FILE: json.dumps(metadata)})
+    metadata = read_metadata(tiny_model)
+    out["linear"] = folder / "linear.pt"
+    linear = torch.jit.script(torch.nn.Linear(3, 3))
+    torch.jit.save(linear, str(out["linear"]), _extra_files={METADATA_FILE: json.dumps(metadata)})
+    del metadata["input_size"]
+    out["no_input_size"] = folder / "no_input_size.pt"
+    module = torch.jit.load(str(tiny_model))
+    torch.jit.save(module, str(out["no_input_size"]), _extra_files={METADATA_FILE: json.dumps(metadata)})
     return out

@@ -107,3 +107,15 @@ def test_a_nan_pose_is_never_returned_and_eval_names_the_frame(damaged_models, t
     assert "non-finite pose for frame" in err
     assert "frame-000000.color.png" in err
     assert not (tmp_path / "e" / "report.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("name", "problem"),
+    [
+        ("no_input_size", "metadata input_size None is not an integer >= 32"),
+        ("linear", "not a NeuroLoc module"),
+    ],
+)
+def test_files_with_copied_or_incomplete_metadata_are_refused_in_one_line(damaged_models, name, problem):
+    with pytest.raises(NeuroLocError, match=f"{name}.pt: {problem}"):
+        Localizer(damaged_models[name])

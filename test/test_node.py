@@ -404,7 +404,7 @@ def test_bad_parameters_are_rejected_with_a_reason(raw_input, name, value, reaso
 
 
 def test_model_swap_succeeds_and_a_bad_one_keeps_the_old_model(
-    raw_input, localizer, tiny_model, other_model, tmp_path
+    raw_input, localizer, tiny_model, other_model, damaged_models, tmp_path
 ):
     probe = raw_input
     rgb = scene(50)
@@ -418,7 +418,7 @@ def test_model_swap_succeeds_and_a_bad_one_keeps_the_old_model(
 
         corrupt = tmp_path / "corrupt.pt"
         corrupt.write_bytes(other_model.read_bytes()[:5000])
-        for bad in (corrupt, tmp_path / "missing.pt"):
+        for bad in (corrupt, tmp_path / "missing.pt", *damaged_models.values()):
             result = probe.set(model_path=str(bad))[0]
             assert not result.successful
             assert "model not swapped" in result.reason
@@ -489,6 +489,7 @@ def test_start_up_failures_end_in_one_line_and_a_non_zero_exit(
         ([f"model_path:={tiny_model}", "device:=gpu"], ["device 'gpu' is not one of cpu, cuda, auto"]),
         ([f"model_path:={damaged_models['flipped']}"], ["flipped.pt", "do not match the sha256"]),
         ([f"model_path:={damaged_models['nan']}"], ["nan.pt", "non-finite pose"]),
+        ([f"model_path:={damaged_models['linear']}"], ["linear.pt", "not a NeuroLoc module"]),
     ]
     # Started together: each process spends most of its life importing torch.
     procs = [start_node(*(a for value in values for a in ("-p", value))) for values, _ in cases]

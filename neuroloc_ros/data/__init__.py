@@ -7,6 +7,7 @@ import argparse
 import importlib
 from pathlib import Path
 
+from neuroloc_ros.argtypes import positive_float
 from neuroloc_ros.data.base import Frame, PoseDataset
 from neuroloc_ros.errors import NeuroLocError
 
@@ -71,7 +72,7 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--max-gap-ms",
-        type=float,
+        type=positive_float,
         default=50.0,
         help="bag: largest time from an image to the ground truth on either side (%(default)s ms)",
     )
