@@ -404,7 +404,7 @@ def test_bad_parameters_are_rejected_with_a_reason(raw_input, name, value, reaso
 
 
 def test_model_swap_succeeds_and_a_bad_one_keeps_the_old_model(
-    raw_input, localizer, tiny_model, other_model, damaged_models, tmp_path
+    raw_input, localizer, tiny_model, other_model, *, damaged_models, tmp_path
 ):
     probe = raw_input
     rgb = scene(50)
