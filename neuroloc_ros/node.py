@@ -281,9 +281,12 @@ class NeuroLocNode(LifecycleNode):
         if self._subscription is not None:
             self.destroy_subscription(self._subscription)
         compressed = self.settings.input_transport == "compressed"
+        # image_transport's convention: the compressed topic is <image>/compressed of the *resolved*
+        # image name, so one remap (-r image:=/cam) moves both transports.
+        image = self.resolve_topic_name("image")
         self._subscription = self.create_subscription(
             CompressedImage if compressed else Image,
-            "image/compressed" if compressed else "image",
+            f"{image}/compressed" if compressed else image,
             self._on_image,
             IMAGE_QOS_PROFILES[self.settings.image_qos],
         )

@@ -567,3 +567,23 @@ def test_a_calibrated_model_publishes_each_frames_own_covariance(raw_input, tiny
         assert not np.allclose(published[0], published[1])  # per frame, not one constant
     finally:
         assert probe.set(model_path=str(tiny_model))[0].successful
+
+
+def test_one_remap_of_image_moves_the_compressed_topic_too(ros_domain, tiny_model, localizer):
+    proc = start_node(
+        "-p", f"model_path:={tiny_model}", "-p", "input_transport:=compressed", "-r", "image:=/cam/front"
+    )  # fmt: skip
+    probe = Probe(ros_domain)
+    try:
+        probe.diag(lambda d: d["state"] == "active", "the node to be active")
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        moved = probe.node.create_publisher(CompressedImage, "/cam/front/compressed", reliable)
+        wait_until(lambda: moved.get_subscription_count() > 0, what="the remapped compressed subscription")
+        assert probe.compressed.get_subscription_count() == 0  # nothing listens on image/compressed
+        probe.compressed = moved
+        rgb = scene(70)
+        msg = compressed_msg(rgb, "png")
+        assert_pose(probe.pose_for(msg), expected_matrix(localizer, rgb, [0.0] * 6 + [1.0]))
+    finally:
+        probe.close()
+        stop_node(proc)
