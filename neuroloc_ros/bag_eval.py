@@ -367,6 +367,8 @@ def bag_eval(
         bar.close()
         writer.close()
     damage = stream.damage
+    if not predictions and damage is None:
+        raise NeuroLocError(f"{bag}: the image topic {image_topic} has no messages")
     meta = {
         **localizer.report_meta(),
         "bag": str(bag),

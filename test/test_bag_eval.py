@@ -210,3 +210,21 @@ def test_unservable_input_says_why(
         == 2
     )
     assert f"{not_a_model}: not a TorchScript file" in capsys.readouterr().err
+
+
+def test_an_image_topic_without_messages_is_an_error_naming_it(
+    tmp_path: Path, tiny_model: Path, capsys
+) -> None:
+    bag = write_bag(tmp_path / "empty", frames=0)
+    assert run(["bag-eval", str(bag), "--model", str(tiny_model), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert f"the image topic {IMAGE_TOPIC} has no messages" in err
+
+
+@pytest.mark.parametrize("gap", ["nan", "-5", "0", "inf"])
+def test_max_gap_must_be_finite_and_positive(tmp_path: Path, tiny_model: Path, gap: str) -> None:
+    bag = write_bag(tmp_path / "bag", frames=2)
+    with pytest.raises(SystemExit) as stop:
+        main(["bag-eval", str(bag), "--model", str(tiny_model), "--max-gap-ms", gap])
+    assert stop.value.code == 2
