@@ -281,3 +281,10 @@ def test_calibrate_adds_an_uncertainty_calibration_that_the_export_serves(straig
         np.testing.assert_array_equal(first.covariance, np.einsum("bij->bji", first.covariance))
         assert ((first.confidence > 0) & (first.confidence <= 1)).all()
         np.testing.assert_array_equal(first.confidence, again.confidence)  # fixed masks: deterministic
+
+
+def test_a_binary_config_file_is_refused_in_one_line(tmp_path: Path):
+    binary = tmp_path / "model.pt"
+    binary.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(NeuroLocError, match=r"model\.pt: not a text file"):
+        load_config(binary, {})
