@@ -9,8 +9,8 @@ the same loss, so training, checkpoints and the exported file format are one for
 - neuroloc: Hebbian storage + multi-head direction attention (the paper's full model)
 
 Outputs are in normalised units: position and grid are (p - mean) / std with the checkpoint's
-PoseStats; rotation is the config's rotation target (neuroloc_ros.model.rotation): the orthonormal
-6-D columns for `r6d`, the log-quaternion for `logq`.
+PoseStats; rotation is the config's rotation target (neuroloc_ros.model.rotation): the raw 6-D
+columns for `r6d` (orthonormalised only when turned into a rotation), the log-quaternion for `logq`.
 
 Distributed training: the Hebbian storage M is a buffer that each forward in training mode
 replaces (not modifies) with an updated one. The trainer keeps ranks identical by averaging the
@@ -30,7 +30,7 @@ from neuroloc_ros.model.attention import DirectionAttention
 from neuroloc_ros.model.config import ModelConfig
 from neuroloc_ros.model.hebbian import HebbianStorage
 from neuroloc_ros.model.resnet import ResNetEncoder, load_resnet_weights
-from neuroloc_ros.model.rotation import rotation_dim, rotation_output
+from neuroloc_ros.model.rotation import rotation_dim
 
 
 class NeuroLocNet(nn.Module):
@@ -68,8 +68,7 @@ class NeuroLocNet(nn.Module):
 
     def heads(self, x: Tensor) -> dict[str, Tensor]:
         """Features (N, D) -> the three heads' outputs (N, 3 / 3 or 6 / 3)."""
-        rotation = rotation_output(self.rotation(x), self.rotation_kind)
-        return {"position": self.position(x), "rotation": rotation, "grid": self.grid(x)}
+        return {"position": self.position(x), "rotation": self.rotation(x), "grid": self.grid(x)}
 
 
 def build_model(cfg: ModelConfig) -> NeuroLocNet:
