@@ -327,7 +327,6 @@ def bag_eval(
     from tqdm import tqdm
 
     from neuroloc_ros.inference import Localizer, NonFiniteOutputError, uncertainty_columns
-    from neuroloc_ros.model.grid import GridSpec
 
     if batch_size < 1:
         raise NeuroLocError(f"--batch-size {batch_size} must be at least 1")
@@ -336,7 +335,7 @@ def bag_eval(
     gt, skip_reason = resolve_ground_truth(bag, gt_topic)
     localizer = Localizer(model, device=device)
     localizer.set_online_memory(False)
-    grid = GridSpec.from_dict(localizer.metadata["grid"])
+    grid = localizer.grid
     total = rosbag_io.message_counts(bag).get(image_topic) or None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -140,15 +140,14 @@ def load_model(settings: NodeSettings) -> ServingModel:
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     localizer = Localizer(settings.model_path, device=device, num_threads=settings.num_threads or None)
-    grid = GridSpec.from_dict(localizer.metadata.get("grid") or {})
-    size = int(localizer.metadata.get("input_size", 64))
+    size = localizer.input_size
     localizer.set_online_memory(False)
     try:
         localizer.predict(np.zeros((size, size, 3), np.uint8))
     except Exception as exc:  # any failure of a test run means the file cannot serve
         raise NeuroLocError(f"{settings.model_path}: test inference failed ({exc})") from None
     localizer.set_online_memory(settings.online_memory)
-    return ServingModel(localizer, settings.model_path, grid)
+    return ServingModel(localizer, settings.model_path, localizer.grid)
 
 
 def descriptor(spec: ParameterSpec) -> ParameterDescriptor:

@@ -69,7 +69,7 @@ def evaluate(
 ) -> Evaluation:
     """Predict every frame of `test_set`; with `train_set`, also run both baselines."""
     localizer = Localizer(model, device=device)
-    grid = GridSpec.from_dict(localizer.metadata["grid"])
+    grid = localizer.grid
     n = len(test_set)
     position, orientation = np.zeros((n, 3)), np.zeros((n, 4))
     pred_grid = np.zeros(n, dtype=np.int64)

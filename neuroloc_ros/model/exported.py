@@ -73,8 +73,7 @@ class ExportedNeuroLoc(nn.Module):
             "grid_index": grid_index,
         }
         if self.has_uncertainty:
-            masks = self.uncertainty.masks.to(features.dtype)
-            masked = self.net.heads((features.unsqueeze(0) * masks.unsqueeze(1)).flatten(0, 1))
+            masked = self.net.masked_heads(features, self.uncertainty.masks)
             signals = frame_signals(out, masked, self.net.rotation_kind, self.pose_std)
             covariance, confidence = self.uncertainty(signals)
             result["covariance"] = covariance

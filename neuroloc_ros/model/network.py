@@ -70,6 +70,10 @@ class NeuroLocNet(nn.Module):
         """Features (N, D) -> the three heads' outputs (N, 3 / 3 or 6 / 3)."""
         return {"position": self.position(x), "rotation": self.rotation(x), "grid": self.grid(x)}
 
+    def masked_heads(self, x: Tensor, masks: Tensor) -> dict[str, Tensor]:
+        """The heads on features (B, D) under K masks (K, D): outputs (K * B, .), pass-major."""
+        return self.heads((x.unsqueeze(0) * masks.to(x.dtype).unsqueeze(1)).flatten(0, 1))
+
 
 def build_model(cfg: ModelConfig) -> NeuroLocNet:
     """A freshly initialised network (storage M at zero)."""

@@ -297,6 +297,7 @@ class Trainer:
         """
         if self.val_images is None:
             return None
+        fit = self.cfg.uncertainty if calibrate_uncertainty is None else calibrate_uncertainty
         loader = DataLoader(self.val_images, batch_size=self.cfg.batch_size, shuffle=False)
         self.net.eval()
         out: dict[str, list[Tensor]] = {"position": [], "rotation": [], "grid": [], "signals": []}
@@ -306,8 +307,9 @@ class Trainer:
             with autocast(self.cfg.precision, self.ctx.device):
                 x = self.net.features(self.prepare(images, train=False))
                 pred = self.net.heads(x)
-                masked = self.net.heads((x.unsqueeze(0) * masks.unsqueeze(1).to(x.dtype)).flatten(0, 1))
-            out["signals"].append(frame_signals(pred, masked, self.cfg.model.rotation, std).cpu())
+                if fit:
+                    masked = self.net.masked_heads(x, masks)
+                    out["signals"].append(frame_signals(pred, masked, self.cfg.model.rotation, std).cpu())
             for k in ("position", "rotation", "grid"):
                 out[k].append(pred[k].float().cpu())
         self.net.train()
@@ -327,7 +329,7 @@ class Trainer:
             true_grid_index=self.grid.index(true_position),
             pred_grid_index=self.grid.index(grid_position),
         )
-        if self.cfg.uncertainty if calibrate_uncertainty is None else calibrate_uncertainty:
+        if fit:
             self.uncertainty = calibrate(
                 torch.cat(out["signals"]),
                 torch.from_numpy(position - true_position),
