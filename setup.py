@@ -36,7 +36,7 @@ setup(
     entry_points={
         "console_scripts": [
             "neuroloc = neuroloc_ros.cli:main",
-            "neuroloc_node = neuroloc_ros.node:main",
+            "neuroloc_node = neuroloc_ros.node.neuroloc_node:main",
         ],
     },
 )

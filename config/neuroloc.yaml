@@ -15,10 +15,26 @@ neuroloc:
     camera_to_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     input_transport: raw        # raw: subscribe `image`; compressed: `image/compressed` (JPEG/PNG)
     image_qos: sensor_data      # sensor_data | reliable | system_default (all depth 1)
-    # Variances x y z roll pitch yaw for ~/pose_with_covariance. Leave unset to use the model's
-    # validation RMS errors squared (or 1 m^2 / 0.09 rad^2 when the model has none).
-    # pose_covariance_diagonal: [0.25, 0.25, 0.25, 0.01, 0.01, 0.04]
+    # Variances x y z roll pitch yaw for ~/pose_with_covariance, e.g. [0.25, 0.25, 0.25, 0.01, 0.01, 0.04].
+    # All six 0.0: the model's (each frame's own for a calibrated model, else its validation RMS
+    # errors squared, else 1 m^2 / 0.09 rad^2).
+    pose_covariance_diagonal: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     max_rate_hz: 0.0            # highest inference rate, 0 = as fast as it can
     online_memory: false        # let the Hebbian memory keep learning from served frames
     publish_grid: true          # publish ~/grid_cell (Marker) and ~/grid_index (Int32)
+    # Decoding limits, checked on the header before any pixel is decoded (image bombs).
+    max_image_pixels: 16000000
+    max_image_aspect_ratio: 10.0
+    # Gating: a frame failing a check goes to ~/pose_rejected only, counted in /diagnostics.
+    min_confidence: 0.0         # calibrated models only; 0 = off
+    max_jump_m: 0.5             # allowed jump from the last accepted pose, plus max_speed_mps x dt; 0 = off
+    max_jump_deg: 20.0          # the same for rotation, plus max_turn_dps x dt; 0 = off
+    max_speed_mps: 1.0          # the robot's top speed
+    max_turn_dps: 60.0          # the robot's top turn rate
+    # Relocalization (~/relocalize, std_srvs/Trigger -> /initialpose for amcl).
+    relocalize_frames: 5
+    relocalize_max_spread_m: 0.5
+    relocalize_max_spread_deg: 10.0
+    relocalize_timeout_s: 10.0
+    initial_pose_on_start: false
     autostart: true             # false: wait for a lifecycle manager to configure and activate

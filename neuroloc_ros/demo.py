@@ -42,7 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     import time
 
-    from neuroloc_ros.node_params import default_model_path
+    from neuroloc_ros.node.params import default_model_path
     from neuroloc_ros.replay import run_replay
 
     bag, model = demo_bag_path(), Path(default_model_path())

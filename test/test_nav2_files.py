@@ -9,7 +9,7 @@ from pathlib import Path
 
 import yaml
 
-from neuroloc_ros.node_params import parameter_specs
+from neuroloc_ros.node.params import parameter_specs
 
 ROOT = Path(__file__).parents[1]
 DECLARED = {spec.name for spec in parameter_specs()}

@@ -27,7 +27,7 @@ from msg_adapters.pose import quat_to_matrix, xyzw_to_wxyz
 from neuroloc_ros.export import export_untrained
 from neuroloc_ros.inference import Localizer, file_sha256
 from neuroloc_ros.model.grid import GridSpec
-from neuroloc_ros.node_params import FALLBACK_COVARIANCE_DIAGONAL
+from neuroloc_ros.node.params import FALLBACK_COVARIANCE_DIAGONAL
 
 NODE = str(Path(sys.executable).parent / "neuroloc_node")
 EXTRINSIC = [0.1, -0.2, 0.3, 0.0, 0.0, 0.38268343, 0.92387953]  # 45 deg about z
@@ -46,9 +46,13 @@ def wait_until(predicate: Callable[[], bool], timeout: float = TIMEOUT, what: st
         time.sleep(0.02)
 
 
+# Random test images give poses that jump around: these tests switch gating off (test_gating.py has it on).
+NO_GATING = ("-p", "max_jump_m:=0.0", "-p", "max_jump_deg:=0.0")
+
+
 def start_node(*args: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [NODE, "--ros-args", *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        [NODE, "--ros-args", *NO_GATING, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
 
 
@@ -366,7 +370,7 @@ def test_accepted_parameters_apply_live(raw_input):
     wait_until(lambda: key in probe.covs, what="covariance")
     variances = np.diag(np.reshape(probe.covs[key].pose.covariance, (6, 6)))
     np.testing.assert_allclose(variances, [0.5, 0.5, 0.5, 0.1, 0.1, 0.2])
-    assert probe.set(pose_covariance_diagonal=[])[0].successful  # back to the model's statistics
+    assert probe.set(pose_covariance_diagonal=[0.0] * 6)[0].successful  # back to the model's statistics
     key = key_of(probe.pose_for(image_msg(scene(42))))
     wait_until(lambda: key in probe.covs, what="covariance")
     variances = np.diag(np.reshape(probe.covs[key].pose.covariance, (6, 6)))
@@ -387,10 +391,14 @@ def test_accepted_parameters_apply_live(raw_input):
         ("camera_to_base", [0.0, 0.0, 0.0], "needs 7 finite numbers"),
         ("camera_to_base", [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "zero norm"),
         ("pose_covariance_diagonal", [1.0, 1.0, 1.0, 1.0, 1.0, -1.0], "must all be > 0"),
-        ("pose_covariance_diagonal", "large", "needs 6 finite numbers"),
+        ("pose_covariance_diagonal", "123456", "Wrong parameter type"),
+        ("pose_covariance_diagonal", [1.0, 2.0], "needs 6 finite numbers"),
+        ("pose_covariance_diagonal", None, "cannot be undeclared"),
+        ("max_image_pixels", 0, "out of range"),
+        ("max_jump_m", float("nan"), "out of range"),
         ("num_threads", 999, "out of range"),
         ("max_rate_hz", -1.0, "out of range"),
-        ("global_frame_id", "", "must not be empty"),
+        ("global_frame_id", "", "must be a non-empty string"),
         ("autostart", False, "read-only"),
     ],
 )

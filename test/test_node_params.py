@@ -2,7 +2,7 @@ from dataclasses import replace
 
 import pytest
 
-from neuroloc_ros.node_params import (
+from neuroloc_ros.node.params import (
     FALLBACK_COVARIANCE_DIAGONAL,
     NodeSettings,
     covariance_diagonal,
@@ -17,7 +17,7 @@ def defaults() -> dict:
 def test_defaults_are_valid_and_described():
     settings = NodeSettings.from_values(defaults())
     assert settings.model_path.endswith("models/demo.pt")
-    assert settings.pose_covariance_diagonal is None
+    assert settings.uses_model_covariance
     assert settings.camera_to_base == (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     assert all(spec.description for spec in parameter_specs())
     assert {spec.name for spec in parameter_specs()} == set(defaults())
@@ -48,8 +48,8 @@ def test_covariance_parameter_wins():
     ("name", "value", "reason"),
     [
         ("camera_to_base", [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0, 1.0], "finite"),
-        ("base_frame_id", "  ", "must not be empty"),
-        ("max_rate_hz", float("inf"), "must be >= 0"),
+        ("base_frame_id", "  ", "must be a non-empty string"),
+        ("max_rate_hz", float("inf"), "not in"),
         ("pose_covariance_diagonal", [1.0, 2.0], "needs 6 finite numbers"),
     ],
 )

@@ -1,10 +1,13 @@
-"""Thread-safe counters of the node (frames in, served, dropped, rejected, latency) for /diagnostics."""
+"""Thread-safe counters of the node (frames in, served, dropped, rejected, gated, latency)."""
 
 from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field
+
+__all__ = ["NodeStats", "StatsSnapshot"]
 
 
 @dataclass(frozen=True)
@@ -16,11 +19,16 @@ class StatsSnapshot:
     dropped: int
     rejected: int
     failed: int
+    gated: int
     input_rate_hz: float
     output_rate_hz: float
     latency_mean_ms: float
     latency_max_ms: float
+    window_served: int
+    window_failed: int
     last_error: str
+    last_gated: str
+    gated_by: dict[str, int] = field(default_factory=dict)
 
 
 class NodeStats:
@@ -28,11 +36,14 @@ class NodeStats:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._totals = {"received": 0, "served": 0, "dropped": 0, "rejected": 0, "failed": 0}
+        self._totals = {"received": 0, "served": 0, "dropped": 0, "rejected": 0, "failed": 0, "gated": 0}
+        self._gated_by: Counter[str] = Counter()
         self._window_start = time.monotonic()
         self._window_received = 0
+        self._window_failed = 0
         self._window_latencies: list[float] = []
         self.last_error = ""
+        self.last_gated = ""
 
     def received(self, replaced_unprocessed: bool) -> None:
         """A frame arrived; the one it replaced, if never processed, is dropped."""
@@ -48,6 +59,13 @@ class NodeStats:
             self._totals["served"] += 1
             self._window_latencies.append(latency_s)
 
+    def gated(self, check: str, reason: str) -> None:
+        """A frame's pose failed the gate's `check` and went to ~/pose_rejected only."""
+        with self._lock:
+            self._totals["gated"] += 1
+            self._gated_by[check] += 1
+            self.last_gated = reason
+
     def rejected(self, reason: str) -> None:
         """A message that is not a usable image."""
         with self._lock:
@@ -58,6 +76,7 @@ class NodeStats:
         """A valid image on which inference failed."""
         with self._lock:
             self._totals["failed"] += 1
+            self._window_failed += 1
             self.last_error = f"inference failed: {reason}"
 
     def snapshot(self) -> StatsSnapshot:
@@ -72,7 +91,12 @@ class NodeStats:
                 output_rate_hz=len(latencies) / span,
                 latency_mean_ms=1000.0 * sum(latencies) / len(latencies) if latencies else 0.0,
                 latency_max_ms=1000.0 * max(latencies, default=0.0),
+                window_served=len(latencies),
+                window_failed=self._window_failed,
                 last_error=self.last_error,
+                last_gated=self.last_gated,
+                gated_by=dict(self._gated_by),
             )
             self._window_start, self._window_received, self._window_latencies = now, 0, []
+            self._window_failed = 0
         return snap

@@ -1,0 +1,5 @@
+"""The ROS 2 node `neuroloc_node` and its pieces; `neuroloc_node` holds the node and `main`.
+
+This package file imports nothing, so the pure modules (params, gating, relocalize, stats, slot)
+load without rclpy for the bag tools and tests.
+"""

@@ -1,0 +1,7 @@
+"""`python -m neuroloc_ros.node`: the same as the `neuroloc_node` executable."""
+
+import sys
+
+from neuroloc_ros.node.neuroloc_node import main
+
+sys.exit(main())

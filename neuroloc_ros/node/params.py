@@ -1,0 +1,293 @@
+"""The node's parameters: declarations (type, default, description, range) and validation, without ROS.
+
+`neuroloc_node` turns `parameter_specs()` into rclpy declarations and `NodeSettings.from_values` into
+the set-parameters check, so a bad value is rejected with the `ValueError`'s message. Every parameter
+has one fixed type, the type of its default: a value of another type is refused by rclpy itself.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from msg_adapters.image import ImageLimits
+from neuroloc_ros.node.gating import GateSettings
+from neuroloc_ros.resources import bundled
+
+__all__ = [
+    "FALLBACK_COVARIANCE_DIAGONAL",
+    "MODEL_COVARIANCE",
+    "MODEL_PARAMETERS",
+    "SUBSCRIPTION_PARAMETERS",
+    "NodeSettings",
+    "ParameterSpec",
+    "covariance_diagonal",
+    "default_model_path",
+    "parameter_specs",
+]
+
+DEVICES = ("cpu", "cuda", "auto")
+TRANSPORTS = ("raw", "compressed")
+IMAGE_QOS = ("sensor_data", "reliable", "system_default")
+IDENTITY_EXTRINSIC = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+
+# pose_covariance_diagonal's value for "the model's covariance": the per-frame one of a calibrated
+# model file, else its validation RMS errors squared, else FALLBACK_COVARIANCE_DIAGONAL.
+MODEL_COVARIANCE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+# 1 m standard deviation per axis, 0.3 rad (about 17 deg) per axis.
+FALLBACK_COVARIANCE_DIAGONAL = (1.0, 1.0, 1.0, 0.09, 0.09, 0.09)
+
+# Parameters whose change means loading (and test-running) a model before it is swapped in.
+MODEL_PARAMETERS = frozenset({"model_path", "device", "num_threads"})
+# Parameters whose change means a new image subscription.
+SUBSCRIPTION_PARAMETERS = frozenset({"input_transport", "image_qos"})
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One declared parameter; its type is the type of `default`."""
+
+    name: str
+    default: Any
+    description: str
+    value_range: tuple[float, float] | None = None
+    read_only: bool = False
+
+
+def default_model_path() -> str:
+    """The bundled demo model: <share>/neuroloc_ros/models/demo.pt, else the repository's models/."""
+    return str(bundled("models/demo.pt"))
+
+
+def parameter_specs() -> tuple[ParameterSpec, ...]:
+    """Every parameter of neuroloc_node, in declaration order."""
+    limits, gate = ImageLimits(), GateSettings()
+    return (
+        ParameterSpec(
+            "model_path",
+            default_model_path(),
+            "exported NeuroLoc model (.pt); a change is loaded and run once before it replaces the "
+            "serving model",
+        ),
+        ParameterSpec("device", "cpu", f"inference device: {' | '.join(DEVICES)}"),
+        ParameterSpec("num_threads", 0, "CPU threads for inference (0 = torch default)", (0, 256)),
+        ParameterSpec("global_frame_id", "map", "frame_id of every output header"),
+        ParameterSpec("base_frame_id", "base_link", "the robot frame whose pose ~/pose reports"),
+        ParameterSpec(
+            "camera_to_base",
+            list(IDENTITY_EXTRINSIC),
+            "pose of base_frame_id in the camera frame, x y z qx qy qz qw; the output is "
+            "camera pose * camera_to_base",
+        ),
+        ParameterSpec(
+            "input_transport",
+            "raw",
+            f"image (sensor_msgs/Image) or image/compressed: {' | '.join(TRANSPORTS)}",
+        ),
+        ParameterSpec("image_qos", "sensor_data", f"input QoS, depth 1: {' | '.join(IMAGE_QOS)}"),
+        ParameterSpec(
+            "pose_covariance_diagonal",
+            list(MODEL_COVARIANCE),
+            "6 variances (x y z roll pitch yaw, all > 0) for ~/pose_with_covariance; all six 0.0 = "
+            "the model's covariance (per frame when calibrated, else the validation RMS errors squared)",
+        ),
+        ParameterSpec("max_rate_hz", 0.0, "highest inference rate (0 = as fast as it can)", (0.0, 1000.0)),
+        ParameterSpec("online_memory", False, "let the Hebbian memory keep learning from served frames"),
+        ParameterSpec("publish_grid", True, "publish ~/grid_cell and ~/grid_index"),
+        ParameterSpec(
+            "max_image_pixels",
+            limits.max_pixels,
+            "larger images (width x height, read from the header before decoding) are rejected",
+            (1, 1_000_000_000),
+        ),
+        ParameterSpec(
+            "max_image_aspect_ratio",
+            limits.max_aspect_ratio,
+            "images whose long side / short side is larger are rejected",
+            (1.0, 1000.0),
+        ),
+        ParameterSpec(
+            "min_confidence",
+            gate.min_confidence,
+            "frames of a calibrated model with a lower confidence are rejected (0 = off)",
+            (0.0, 1.0),
+        ),
+        ParameterSpec(
+            "max_jump_m",
+            gate.max_jump_m,
+            "a pose further than max_jump_m + max_speed_mps x (time since the last accepted pose) "
+            "from the last accepted one is rejected (0 = off)",
+            (0.0, 1000.0),
+        ),
+        ParameterSpec(
+            "max_jump_deg",
+            gate.max_jump_deg,
+            "the same for the rotation, with max_turn_dps (0 = off)",
+            (0.0, 180.0),
+        ),
+        ParameterSpec(
+            "max_speed_mps", gate.max_speed_mps, "the robot's top speed, for max_jump_m", (0.0, 1000.0)
+        ),
+        ParameterSpec(
+            "max_turn_dps", gate.max_turn_dps, "the robot's top turn rate, for max_jump_deg", (0.0, 36000.0)
+        ),
+        ParameterSpec("relocalize_frames", 5, "frames ~/relocalize averages into one /initialpose", (1, 100)),
+        ParameterSpec(
+            "relocalize_max_spread_m",
+            0.5,
+            "~/relocalize refuses when a frame's position is further than this from the average",
+            (0.0, 1000.0),
+        ),
+        ParameterSpec(
+            "relocalize_max_spread_deg",
+            10.0,
+            "~/relocalize refuses when a frame's rotation is further than this from the average",
+            (0.0, 180.0),
+        ),
+        ParameterSpec(
+            "relocalize_timeout_s", 10.0, "how long ~/relocalize waits for its frames", (0.1, 600.0)
+        ),
+        ParameterSpec(
+            "initial_pose_on_start",
+            False,
+            "relocalize once after activation and publish the result on /initialpose",
+        ),
+        ParameterSpec(
+            "autostart",
+            True,
+            "configure and activate on start-up (false: wait for a lifecycle manager)",
+            read_only=True,
+        ),
+    )
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} {value!r} is not one of {', '.join(choices)}")
+    return value
+
+
+def _finite(name: str, values: Any, length: int) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} needs {length} finite numbers, got {values!r}") from None
+    if len(values) != length or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{name} needs {length} finite numbers, got {list(values)}")
+    return values
+
+
+def _in_range(name: str, value: Any, lo: float, hi: float) -> float:
+    number = float(value)
+    if not lo <= number <= hi:
+        raise ValueError(f"{name} {value} is not in [{lo}, {hi}]")
+    return number
+
+
+@dataclass(frozen=True)
+class NodeSettings:
+    """Validated parameter values, as the node uses them."""
+
+    model_path: str
+    device: str
+    num_threads: int
+    global_frame_id: str
+    base_frame_id: str
+    camera_to_base: tuple[float, ...]
+    input_transport: str
+    image_qos: str
+    pose_covariance_diagonal: tuple[float, ...]
+    max_rate_hz: float
+    online_memory: bool
+    publish_grid: bool
+    max_image_pixels: int
+    max_image_aspect_ratio: float
+    min_confidence: float
+    max_jump_m: float
+    max_jump_deg: float
+    max_speed_mps: float
+    max_turn_dps: float
+    relocalize_frames: int
+    relocalize_max_spread_m: float
+    relocalize_max_spread_deg: float
+    relocalize_timeout_s: float
+    initial_pose_on_start: bool
+    autostart: bool
+
+    @classmethod
+    def from_values(cls, values: dict[str, Any]) -> NodeSettings:
+        """Check every value; raise ValueError with the reason for the first bad one."""
+        for name in ("model_path", "global_frame_id", "base_frame_id"):
+            if not isinstance(values[name], str) or not values[name].strip():
+                raise ValueError(f"{name} must be a non-empty string")
+        extrinsic = _finite("camera_to_base", values["camera_to_base"], 7)
+        if math.hypot(*extrinsic[3:]) < 1e-6:
+            raise ValueError("camera_to_base quaternion (qx qy qz qw) has zero norm")
+        covariance = _finite("pose_covariance_diagonal", values["pose_covariance_diagonal"], 6)
+        if covariance != MODEL_COVARIANCE and min(covariance) <= 0.0:
+            raise ValueError(
+                f"pose_covariance_diagonal values must all be > 0 (or all 0.0 for the model's), "
+                f"got {list(covariance)}"
+            )
+        ranged = {spec.name: spec.value_range for spec in parameter_specs() if spec.value_range}
+        numbers = {name: _in_range(name, values[name], *span) for name, span in ranged.items()}
+        return cls(
+            model_path=values["model_path"],
+            device=_choice("device", values["device"], DEVICES),
+            num_threads=int(numbers["num_threads"]),
+            global_frame_id=values["global_frame_id"],
+            base_frame_id=values["base_frame_id"],
+            camera_to_base=extrinsic,
+            input_transport=_choice("input_transport", values["input_transport"], TRANSPORTS),
+            image_qos=_choice("image_qos", values["image_qos"], IMAGE_QOS),
+            pose_covariance_diagonal=covariance,
+            max_rate_hz=numbers["max_rate_hz"],
+            online_memory=bool(values["online_memory"]),
+            publish_grid=bool(values["publish_grid"]),
+            max_image_pixels=int(numbers["max_image_pixels"]),
+            max_image_aspect_ratio=numbers["max_image_aspect_ratio"],
+            min_confidence=numbers["min_confidence"],
+            max_jump_m=numbers["max_jump_m"],
+            max_jump_deg=numbers["max_jump_deg"],
+            max_speed_mps=numbers["max_speed_mps"],
+            max_turn_dps=numbers["max_turn_dps"],
+            relocalize_frames=int(numbers["relocalize_frames"]),
+            relocalize_max_spread_m=numbers["relocalize_max_spread_m"],
+            relocalize_max_spread_deg=numbers["relocalize_max_spread_deg"],
+            relocalize_timeout_s=numbers["relocalize_timeout_s"],
+            initial_pose_on_start=bool(values["initial_pose_on_start"]),
+            autostart=bool(values["autostart"]),
+        )
+
+    @property
+    def image_limits(self) -> ImageLimits:
+        """The decoding limits for msg_adapters."""
+        return ImageLimits(self.max_image_pixels, self.max_image_aspect_ratio)
+
+    @property
+    def gate(self) -> GateSettings:
+        """The gating thresholds."""
+        return GateSettings(
+            self.min_confidence, self.max_jump_m, self.max_jump_deg, self.max_speed_mps, self.max_turn_dps
+        )
+
+    @property
+    def uses_model_covariance(self) -> bool:
+        """pose_covariance_diagonal asks for the model's covariance."""
+        return self.pose_covariance_diagonal == MODEL_COVARIANCE
+
+
+def covariance_diagonal(settings: NodeSettings, metadata: dict[str, Any]) -> tuple[float, ...]:
+    """Variances for ~/pose_with_covariance: the parameter, else validation RMSE^2, else the fallback."""
+    if not settings.uses_model_covariance:
+        return settings.pose_covariance_diagonal
+    validation = metadata.get("validation") or {}
+    try:
+        rmse = [*validation["position_rmse_m"], *validation["orientation_rmse_rad"]]
+        variances = tuple(float(v) ** 2 for v in rmse)
+    except (KeyError, TypeError, ValueError):
+        return FALLBACK_COVARIANCE_DIAGONAL
+    if len(variances) != 6 or not all(math.isfinite(v) and v > 0 for v in variances):
+        return FALLBACK_COVARIANCE_DIAGONAL
+    return variances
