@@ -1,232 +1,35 @@
 """neuroloc_node in its own process; publishers, subscribers and parameter clients in this one."""
 
-import subprocess
-import sys
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from lifecycle_msgs.msg import Transition
-from lifecycle_msgs.srv import ChangeState
-from rcl_interfaces.srv import GetParameters, SetParameters
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter, parameter_value_to_python
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_probe import (
+    EXTRINSIC,
+    Probe,
+    assert_pose,
+    compressed_msg,
+    expected_matrix,
+    image_msg,
+    key_of,
+    message_matrix,
+    scene,
+    start_node,
+    stop_node,
+    wait_until,
+)
 from sensor_msgs.msg import CompressedImage, Image
-from std_msgs.msg import Int32
 from visualization_msgs.msg import Marker
 
-from msg_adapters.image import ENCODINGS, compressed_to_rgb, image_to_rgb, rgb_to_compressed, rgb_to_image
-from msg_adapters.pose import quat_to_matrix, xyzw_to_wxyz
+from msg_adapters.image import ENCODINGS, compressed_to_rgb, image_to_rgb
 from neuroloc_ros.export import export_untrained
 from neuroloc_ros.inference import Localizer, file_sha256
 from neuroloc_ros.model.grid import GridSpec
 from neuroloc_ros.node.params import FALLBACK_COVARIANCE_DIAGONAL
-
-NODE = str(Path(sys.executable).parent / "neuroloc_node")
-EXTRINSIC = [0.1, -0.2, 0.3, 0.0, 0.0, 0.38268343, 0.92387953]  # 45 deg about z
-TIMEOUT = 30.0
-
-
-def key_of(msg: object) -> tuple[int, int]:
-    return msg.header.stamp.sec, msg.header.stamp.nanosec
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float = TIMEOUT, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
-
-
-# Random test images give poses that jump around: these tests switch gating off (test_gating.py has it on).
-NO_GATING = ("-p", "max_jump_m:=0.0", "-p", "max_jump_deg:=0.0")
-
-
-def start_node(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [NODE, "--ros-args", *NO_GATING, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-
-
-def stop_node(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.send_signal(2)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    return proc.communicate()[0]
-
-
-class Probe:
-    """The test side: image publishers, output subscribers, parameter and lifecycle clients."""
-
-    def __init__(self, domain: int) -> None:
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("neuroloc_probe", context=self.context)
-        self.lock = threading.Lock()
-        self.poses: dict[tuple[int, int], PoseStamped] = {}
-        self.covs: dict[tuple[int, int], PoseWithCovarianceStamped] = {}
-        self.markers: dict[tuple[int, int], Marker] = {}
-        self.indices: list[int] = []
-        self.diagnostics: list[dict[str, str]] = []
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(
-            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
-        )
-        self.raw = self.node.create_publisher(Image, "image", reliable)
-        self.compressed = self.node.create_publisher(CompressedImage, "image/compressed", reliable)
-        sub = self.node.create_subscription
-        sub(PoseStamped, "/neuroloc/pose", self._keep(self.poses), reliable)
-        sub(PoseWithCovarianceStamped, "/neuroloc/pose_with_covariance", self._keep(self.covs), latched)
-        sub(Marker, "/neuroloc/grid_cell", self._keep(self.markers), reliable)
-        sub(Int32, "/neuroloc/grid_index", lambda m: self.indices.append(m.data), reliable)
-        sub(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
-        self.set_client = self.node.create_client(SetParameters, "/neuroloc/set_parameters")
-        self.get_client = self.node.create_client(GetParameters, "/neuroloc/get_parameters")
-        self.lifecycle = self.node.create_client(ChangeState, "/neuroloc/change_state")
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
-        self.next_stamp = 1
-
-    def _keep(self, store: dict) -> Callable:
-        def keep(msg: object) -> None:
-            with self.lock:
-                store[key_of(msg)] = msg
-
-        return keep
-
-    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        for status in msg.status:
-            if status.name == "neuroloc: localizer":
-                self.diagnostics.append({kv.key: kv.value for kv in status.values} | {"level": status.level})
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.thread.join(timeout=10)
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
-
-    def diag(self, predicate: Callable[[dict], bool] = lambda d: True, what: str = "diagnostics") -> dict:
-        """The first diagnostics report from now on that satisfies `predicate`."""
-        start = len(self.diagnostics)
-        found: list[dict] = []
-
-        def check() -> bool:
-            found[:] = [d for d in self.diagnostics[start:] if predicate(d)]
-            return bool(found)
-
-        wait_until(check, what=what)
-        return found[0]
-
-    def latest(self) -> dict:
-        """The newest diagnostics report already received."""
-        wait_until(lambda: bool(self.diagnostics), what="diagnostics")
-        return self.diagnostics[-1]
-
-    def wait_active(self) -> None:
-        self.diag(lambda d: d["state"] == "active", "the node to be active")
-        wait_until(lambda: self.raw.get_subscription_count() > 0, what="the node's image subscription")
-        wait_until(lambda: self.node.count_publishers("/neuroloc/pose") > 0, what="the pose publisher")
-
-    def _call(self, client: object, request: object) -> object:
-        assert client.wait_for_service(timeout_sec=TIMEOUT)
-        future = client.call_async(request)
-        wait_until(future.done, what="a service reply")
-        return future.result()
-
-    def set(self, **values: object) -> list:
-        request = SetParameters.Request(
-            parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
-        )
-        return self._call(self.set_client, request).results
-
-    def get(self, name: str) -> object:
-        reply = self._call(self.get_client, GetParameters.Request(names=[name]))
-        return parameter_value_to_python(reply.values[0])
-
-    def transition(self, transition_id: int) -> bool:
-        request = ChangeState.Request(transition=Transition(id=transition_id))
-        return self._call(self.lifecycle, request).success
-
-    def stamp(self) -> tuple[int, int]:
-        self.next_stamp += 1
-        return self.next_stamp, 1000 * self.next_stamp
-
-    def send(self, msg: Image | CompressedImage) -> tuple[int, int]:
-        key = self.stamp()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = key
-        msg.header.frame_id = "camera"
-        (self.compressed if isinstance(msg, CompressedImage) else self.raw).publish(msg)
-        return key
-
-    def pose_for(self, msg: Image | CompressedImage) -> PoseStamped:
-        """Publish `msg` (again every second: the node's QoS is best effort) until its pose arrives."""
-        key = self.send(msg)
-        deadline = time.monotonic() + TIMEOUT
-        while time.monotonic() < deadline:
-            try:
-                wait_until(lambda: key in self.poses, timeout=1.0)
-                return self.poses[key]
-            except AssertionError:
-                (self.compressed if isinstance(msg, CompressedImage) else self.raw).publish(msg)
-        raise AssertionError(f"no pose for the image stamped {key}")
-
-
-def image_msg(rgb: np.ndarray, encoding: str = "rgb8", pad: int = 0) -> Image:
-    step, data = rgb_to_image(rgb, encoding)
-    if pad:
-        rows = np.frombuffer(data, np.uint8).reshape(rgb.shape[0], step)
-        data = np.concatenate([rows, np.full((rgb.shape[0], pad), 7, np.uint8)], axis=1).tobytes()
-    msg = Image(encoding=encoding, height=rgb.shape[0], width=rgb.shape[1], step=step + pad)
-    msg.data = data
-    return msg
-
-
-def compressed_msg(rgb: np.ndarray, fmt: str) -> CompressedImage:
-    msg = CompressedImage()
-    msg.format, msg.data = rgb_to_compressed(rgb, fmt)
-    return msg
-
-
-def scene(seed: int, h: int = 48, w: int = 64) -> np.ndarray:
-    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
-
-
-def pose_matrix(position: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3] = quat_to_matrix(quat_wxyz)
-    m[:3, 3] = position
-    return m
-
-
-def message_matrix(pose: PoseStamped) -> np.ndarray:
-    p, o = pose.pose.position, pose.pose.orientation
-    return pose_matrix(np.array([p.x, p.y, p.z]), xyzw_to_wxyz([o.x, o.y, o.z, o.w]))
-
-
-def expected_matrix(localizer: Localizer, rgb: np.ndarray, extrinsic: list[float]) -> np.ndarray:
-    """world<-camera from the model, times camera<-base from the extrinsic, as 4 x 4 matrices."""
-    pred = localizer.predict(rgb)
-    ext = np.asarray(extrinsic)
-    return pose_matrix(pred.position[0], pred.orientation_wxyz[0]) @ pose_matrix(
-        ext[:3], xyzw_to_wxyz(ext[3:])
-    )
-
-
-def assert_pose(pose: PoseStamped, expected: np.ndarray) -> None:
-    np.testing.assert_allclose(message_matrix(pose), expected, atol=2e-4)
 
 
 @pytest.fixture(scope="module")

@@ -379,14 +379,18 @@ class NeuroLocNode(LifecycleNode):
         result = self._relocalize()
         response.success = not isinstance(result, str)
         response.message = describe(result)
-        log = self.get_logger().info if response.success else self.get_logger().warning
-        log(f"relocalize: {response.message}")
+        self._log_relocalization("relocalize", result)
         return response
 
     def _initial_pose(self) -> None:
-        result = self._relocalize()
-        log = self.get_logger().warning if isinstance(result, str) else self.get_logger().info
-        log(f"initial pose on start: {describe(result)}")
+        self._log_relocalization("initial pose on start", self._relocalize())
+
+    def _log_relocalization(self, what: str, result: Relocalization | str) -> None:
+        # rclpy's logger wants one severity per call site.
+        if isinstance(result, str):
+            self.get_logger().warning(f"{what}: {describe(result)}")
+        else:
+            self.get_logger().info(f"{what}: {describe(result)}")
 
 
 def describe(result: Relocalization | str) -> str:
