@@ -27,9 +27,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from neuroloc_ros import rosbag_io
-from neuroloc_ros.argtypes import positive_float
+from neuroloc_ros.argtypes import non_negative_float, positive_float
 from neuroloc_ros.data.matching import match_poses
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.node.gating import GateSettings, gate_trajectory
 
 PREDICTION_TOPIC = "/neuroloc/pose"
 DEFAULT_GT_TOPIC = "/ground_truth/pose"
@@ -200,6 +201,12 @@ class Predictions:
             np.array(self.grid_index, dtype=np.int64),
         )
 
+    def gate(self, settings: GateSettings, confidence: list[float] | None = None) -> NDArray[np.bool_]:
+        """(N,) bool: the frames the node's gate would keep, taken in stamp order."""
+        stamps, positions, orientations, _ = self.arrays()
+        scores = None if confidence is None else np.asarray(confidence, dtype=np.float64)
+        return gate_trajectory(settings, stamps, positions, orientations, scores)
+
 
 class PredictionBag:
     """The output bag: predictions on /neuroloc/pose, ground truth interleaved in bag-time order."""
@@ -281,15 +288,26 @@ def write_outputs(
     meta: dict[str, Any],
     max_gap_ns: int,
     extra: dict[str, NDArray[Any]] | None = None,
+    gating: tuple[GateSettings, NDArray[np.bool_]] | None = None,
     print_table: bool = True,
 ) -> dict[str, Any] | None:
-    """The report of the matched frames (None when metrics are skipped; pred.tum is still written)."""
+    """The report of the matched frames (None when metrics are skipped; pred.tum is still written).
+
+    `gating` is the gate's settings and, per prediction, whether it passed: the report's meta then
+    holds the accuracy of all frames and of the kept ones.
+    """
+    from neuroloc_ros.evaluation.metrics import format_gating, gating_summary, per_frame_errors
     from neuroloc_ros.evaluation.report import write_report, write_tum
 
     out.mkdir(parents=True, exist_ok=True)
     if gt is not None and len(predictions):
         results, matched = frame_results(predictions, gt, grid, scene, max_gap_ns=max_gap_ns, extra=extra)
         meta["skipped_without_ground_truth"] = int(len(matched) - matched.sum())
+        if len(results) and gating is not None:
+            settings, accepted = gating
+            summary = gating_summary(*per_frame_errors(results), accepted[matched])
+            meta["gating"] = {"settings": settings._asdict(), **summary}
+            print(format_gating(meta["gating"]))
         if len(results):
             return write_report(out, results, scene=scene, method=method, meta=meta, print_table=print_table)
         skip_reason = f"no image stamp lies within {max_gap_ns / 1e6:g} ms of the ground truth on {gt.topic}"
@@ -320,10 +338,15 @@ def bag_eval(
     batch_size: int = 16,
     max_gap_ms: float = 50.0,
     device: str = "cpu",
+    gate: GateSettings | None = None,
     progress: bool = True,
     print_table: bool = True,
 ) -> BagEvalResult:
-    """Stream the bag through the model; write the report and the prediction bag into `out`."""
+    """Stream the bag through the model; write the report and the prediction bag into `out`.
+
+    The predictions are also passed through the node's gate (`gate`, default GateSettings()) in
+    stamp order, and the report gives the accuracy before and after it.
+    """
     from tqdm import tqdm
 
     from neuroloc_ros.inference import Localizer, NonFiniteOutputError, uncertainty_columns
@@ -333,6 +356,7 @@ def bag_eval(
     bag = Path(bag)
     image_type = rosbag_io.topic_type(bag, image_topic, rosbag_io.IMAGE_TYPES)
     gt, skip_reason = resolve_ground_truth(bag, gt_topic)
+    gate = gate or GateSettings()
     localizer = Localizer(model, device=device)
     localizer.set_online_memory(False)
     grid = localizer.grid
@@ -391,6 +415,7 @@ def bag_eval(
         max_gap_ns=round(max_gap_ms * 1e6),
         print_table=print_table,
         extra={k: np.asarray(v) for k, v in uncertainty.items()},
+        gating=(gate, predictions.gate(gate, uncertainty.get("confidence"))),
     )
     return BagEvalResult(summary, len(predictions), seconds, writer.path, damage)
 
@@ -413,6 +438,27 @@ def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
         default=50.0,
         help="ground truth match window per side (%(default)s ms)",
     )
+    defaults = GateSettings()
+    gating = parser.add_argument_group("gating (the node's parameters of the same names; 0 = off)")
+    for name, unit in (
+        ("min_confidence", ""),
+        ("max_jump_m", "m"),
+        ("max_jump_deg", "deg"),
+        ("max_speed_mps", "m/s"),
+        ("max_turn_dps", "deg/s"),
+    ):
+        gating.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=non_negative_float,
+            default=getattr(defaults, name),
+            metavar=unit.upper() or "C",
+            help="%(default)s",
+        )
+
+
+def gate_settings(args: argparse.Namespace) -> GateSettings:
+    """The gate of the parsed --min-confidence ... --max-turn-dps arguments."""
+    return GateSettings(*(getattr(args, name) for name in GateSettings._fields))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -442,6 +488,7 @@ def _cmd_bag_eval(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         max_gap_ms=args.max_gap_ms,
         device=args.device,
+        gate=gate_settings(args),
         progress=not args.quiet,
     )
     rate = result.frames / result.seconds if result.seconds > 0 else float("nan")

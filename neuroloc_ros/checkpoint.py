@@ -7,7 +7,11 @@ holds only tensors, dicts, lists, numbers and strings.
 from __future__ import annotations
 
 import os
+import pickle
+import re
 import tempfile
+import warnings
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -91,16 +95,53 @@ def save_checkpoint(path: Path, ckpt: Checkpoint) -> None:
         raise
 
 
+def _is_torchscript(path: Path) -> bool:
+    """Whether `path` is a TorchScript archive (torch.jit.save), judged by its zip entries."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any(name.rsplit("/", 1)[-1] == "constants.pkl" for name in archive.namelist())
+    except (zipfile.BadZipFile, OSError, EOFError):
+        return False
+
+
+def read_torch_file(path: Path, what: str) -> Any:
+    """torch.load(weights_only=True) of a file of tensors and plain data, without torch's warnings.
+
+    A pickled object is refused unread (a pickle is never run); a TorchScript archive, an empty,
+    corrupt or foreign file raise a one-line NeuroLocError "PATH: not a readable WHAT (...)".
+    """
+    path = Path(path)
+    if _is_torchscript(path):
+        raise NeuroLocError(f"{path}: not a readable {what} (it is an exported TorchScript model)")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        why = (
+            f"it holds a pickled {found[1]}; only tensors and plain data are loaded"
+            if found
+            else "not a torch.save file of tensors and plain data"
+        )
+        raise NeuroLocError(f"{path}: not a readable {what} ({why})") from None
+    except EOFError:
+        raise NeuroLocError(f"{path}: not a readable {what} (empty or truncated)") from None
+    except Exception as exc:
+        reason = re.sub(r"\x1b\[[0-9;]*m", "", first_line(exc))[:100]
+        raise NeuroLocError(
+            f"{path}: not a readable {what} (corrupt or truncated: {type(exc).__name__}: {reason})"
+        ) from None
+
+
 def load_checkpoint(path: Path) -> Checkpoint:
     """Read a checkpoint; a missing, corrupt, truncated or foreign file raises NeuroLocError."""
     path = Path(path)
+    if path.is_dir():
+        raise NeuroLocError(f"{path}: is a directory, not a checkpoint file")
     if not path.is_file():
         raise NeuroLocError(f"{path}: no such checkpoint file")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        reason = first_line(exc)[:120]
-        raise NeuroLocError(f"{path}: not a readable checkpoint (corrupt or truncated: {reason})") from None
+    payload = read_torch_file(path, "checkpoint")
     if isinstance(payload, dict) and payload.get("format") == OLD_FORMAT:
         payload = _upgrade(path, payload)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:

@@ -5,6 +5,7 @@ import errno
 import importlib
 import os
 import sys
+from typing import NoReturn
 
 from neuroloc_ros import __version__
 from neuroloc_ros.errors import NeuroLocError
@@ -25,9 +26,20 @@ COMMAND_MODULES = (
 )
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line on stderr (the usage is under --help).
+
+    Subcommand parsers inherit the class (argparse makes them with the parent's type).
+    """
+
+    def error(self, message: str) -> NoReturn:
+        """Print `PROG: error: MESSAGE (see PROG --help)` and exit with code 2."""
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Return the parser with every subcommand registered."""
-    parser = argparse.ArgumentParser(prog="neuroloc", description="NeuroLoc visual localization tools.")
+    parser = OneLineParser(prog="neuroloc", description="NeuroLoc visual localization tools.")
     parser.add_argument("--version", action="version", version=f"neuroloc_ros {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:

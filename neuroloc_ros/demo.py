@@ -42,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     import time
 
+    from neuroloc_ros.node.gating import GateSettings
     from neuroloc_ros.node.params import default_model_path
     from neuroloc_ros.replay import run_replay
 
@@ -63,6 +64,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         max_gap_ms=50.0,
         quiet=args.quiet,
+        **GateSettings()._asdict(),  # the node's default gate
     )
     run_replay(replay_args)
     seconds = time.monotonic() - started

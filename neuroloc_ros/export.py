@@ -85,6 +85,8 @@ def build_exported(
 def _write(module: ExportedNeuroLoc, metadata: dict[str, Any], out: Path) -> Path:
     import torch
 
+    if Path(out).is_dir():
+        raise NeuroLocError(f"{out}: is a directory, not a model file to write")
     scripted = torch.jit.script(module)
     metadata = {**metadata, "format": FORMAT, "package_version": __version__}
     metadata["weights_sha256"] = weights_sha256(module.net)
@@ -212,6 +214,8 @@ def export_untrained(
 def read_metadata(path: Path) -> dict[str, Any]:
     """The metadata of an exported file (read from the archive, without loading the model)."""
     path = Path(path)
+    if path.is_dir():
+        raise NeuroLocError(f"{path}: is a directory, not a model file")
     if not path.is_file():
         raise NeuroLocError(f"{path}: no such model file")
     try:

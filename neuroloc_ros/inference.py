@@ -59,21 +59,26 @@ def model_meta(path: Path, metadata: dict[str, Any], sha256: str | None = None) 
     }
 
 
+def checked_metadata(path: Path) -> tuple[dict[str, Any], int, GridSpec]:
+    """An exported file's metadata with its input size and grid, checked without loading the model."""
+    metadata: dict[str, Any] = read_metadata(path)
+    size = metadata.get("input_size")
+    if isinstance(size, bool) or not isinstance(size, int) or size < 32:
+        raise NeuroLocError(f"{path}: metadata input_size {size!r} is not an integer >= 32")
+    try:
+        grid = GridSpec.from_dict(metadata.get("grid") or {})
+    except NeuroLocError as exc:
+        raise NeuroLocError(f"{path}: metadata {exc}") from None
+    return metadata, size, grid
+
+
 class Localizer:
     """An exported model loaded with torch.jit.load; predicts under torch.inference_mode."""
 
     def __init__(self, path: Path, device: str = "cpu", num_threads: int | None = None) -> None:
         self.path = Path(path)
-        self.metadata: dict[str, Any] = read_metadata(self.path)
+        self.metadata, self.input_size, self.grid = checked_metadata(self.path)
         self.sha256 = file_sha256(self.path)
-        size = self.metadata.get("input_size")
-        if isinstance(size, bool) or not isinstance(size, int) or size < 32:
-            raise NeuroLocError(f"{self.path}: metadata input_size {size!r} is not an integer >= 32")
-        self.input_size = size
-        try:
-            self.grid = GridSpec.from_dict(self.metadata.get("grid") or {})
-        except NeuroLocError as exc:
-            raise NeuroLocError(f"{self.path}: metadata {exc}") from None
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         try:

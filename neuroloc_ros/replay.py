@@ -30,11 +30,19 @@ from typing import Any
 import numpy as np
 
 from neuroloc_ros import rosbag_io
-from neuroloc_ros.bag_eval import Predictions, add_bag_arguments, resolve_ground_truth, write_outputs
+from neuroloc_ros.bag_eval import (
+    Predictions,
+    add_bag_arguments,
+    gate_settings,
+    resolve_ground_truth,
+    write_outputs,
+)
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.node.gating import GateSettings
 
 POSE_TOPIC = "/neuroloc/pose"
 GRID_TOPIC = "/neuroloc/grid_cell"
+REJECTED_TOPIC = "/neuroloc/pose_rejected"
 NODE_EXECUTABLE = "neuroloc_node"
 START_TIMEOUT_S = 120.0
 LOSSLESS_TIMEOUT_S = 30.0
@@ -53,9 +61,13 @@ class Sent:
 
 @dataclass
 class Received:
-    """Poses and grid cells from the node, keyed by header stamp, with arrival times."""
+    """Poses and grid cells from the node, keyed by header stamp, with arrival times.
+
+    `poses` holds every frame's pose, the gated ones (on ~/pose_rejected, stamps in `rejected`) too.
+    """
 
     poses: dict[int, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict)
+    rejected: set[int] = field(default_factory=set)
     grid_index: dict[int, int] = field(default_factory=dict)
     cond: threading.Condition = field(default_factory=threading.Condition)
 
@@ -69,8 +81,10 @@ def isolated_environment(start_node: bool) -> dict[str, str]:
     return env
 
 
-def node_command(model: Path, image_topic: str, compressed: bool, lossless: bool) -> list[str]:
-    """neuroloc_node's command line: the model, transport and QoS the bag needs, frozen memory."""
+def node_command(
+    model: Path, image_topic: str, compressed: bool, lossless: bool, gate: GateSettings
+) -> list[str]:
+    """neuroloc_node's command line: the model, transport and QoS the bag needs, frozen memory, the gate."""
     executable = Path(sys.executable).with_name(NODE_EXECUTABLE)
     input_name = "image/compressed" if compressed else "image"
     return [
@@ -81,6 +95,7 @@ def node_command(model: Path, image_topic: str, compressed: bool, lossless: bool
         "-p", f"image_qos:={'reliable' if lossless else 'sensor_data'}",
         "-p", "online_memory:=false",
         "-r", f"{input_name}:={image_topic}",
+        *(a for name, value in gate._asdict().items() for a in ("-p", f"{name}:={float(value)}")),
     ]  # fmt: skip
 
 
@@ -104,6 +119,9 @@ class LiveClient:
             CompressedImage if compressed else Image, image_topic, QoSProfile(depth=10)
         )
         self.poses = self.node.create_subscription(PoseStamped, POSE_TOPIC, self._on_pose, reliable)
+        self.rejected = self.node.create_subscription(
+            PoseStamped, REJECTED_TOPIC, lambda msg: self._on_pose(msg, rejected=True), reliable
+        )
         self.cells = self.node.create_subscription(Marker, GRID_TOPIC, self._on_cell, reliable)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -114,12 +132,14 @@ class LiveClient:
     def _stamp(msg: Any) -> int:
         return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
-    def _on_pose(self, msg: Any) -> None:
+    def _on_pose(self, msg: Any, rejected: bool = False) -> None:
         now = time.monotonic()
         p, q = msg.pose.position, msg.pose.orientation
         pose = (np.array([p.x, p.y, p.z]), np.array([q.w, q.x, q.y, q.z]), now)
         with self.received.cond:
             self.received.poses[self._stamp(msg)] = pose
+            if rejected:
+                self.received.rejected.add(self._stamp(msg))
             self.received.cond.notify_all()
 
     def _on_cell(self, msg: Any) -> None:
@@ -279,19 +299,22 @@ def live_statistics(sent: list[Sent], received: Received) -> dict[str, Any]:
     }
 
 
-def served_frames(sent: list[Sent], received: Received, grid: Any) -> tuple[Predictions, np.ndarray]:
-    """The predictions of the images whose pose came back, in sending order, and their latency (ms).
+def served_frames(
+    sent: list[Sent], received: Received, grid: Any
+) -> tuple[Predictions, np.ndarray, np.ndarray]:
+    """The predictions of the images whose pose came back (sending order), latency (ms), gate kept.
 
     The grid cell is the one on /neuroloc/grid_cell with the image's stamp, else the cell of the pose.
     """
-    predictions, latency_ms = Predictions(), []
+    predictions, latency_ms, kept = Predictions(), [], []
     for s in sent:
         if s.stamp_ns in received.poses:
             position, orientation, arrived = received.poses[s.stamp_ns]
             cell = received.grid_index.get(s.stamp_ns, int(grid.index(position[None])[0]))
             predictions.add(s.bag_time_ns, s.stamp_ns, position, orientation, cell)
             latency_ms.append((arrived - s.sent_s) * 1e3)
-    return predictions, np.array(latency_ms)
+            kept.append(s.stamp_ns not in received.rejected)
+    return predictions, np.array(latency_ms), np.array(kept, dtype=bool)
 
 
 @dataclass
@@ -315,15 +338,15 @@ def replay(
     start_node: bool = True,
     max_frames: int | None = None,
     max_gap_ms: float = 50.0,
+    gate: GateSettings | None = None,
     progress: bool = True,
 ) -> ReplayResult:
     """Replay the bag's images through the node; write the report, live.json and node.log."""
     from tqdm import tqdm
 
-    from neuroloc_ros.export import read_metadata
-    from neuroloc_ros.inference import model_meta
-    from neuroloc_ros.model.grid import GridSpec
+    from neuroloc_ros.inference import Localizer, checked_metadata, model_meta
 
+    gate = gate or GateSettings()
     if not rate > 0:
         raise NeuroLocError(f"--rate {rate} must be positive")
     if max_frames is not None and max_frames < 1:
@@ -332,8 +355,14 @@ def replay(
     image_type = rosbag_io.topic_type(bag, image_topic, rosbag_io.IMAGE_TYPES)
     compressed = image_type == rosbag_io.COMPRESSED_IMAGE
     gt, skip_reason = resolve_ground_truth(bag, gt_topic)
-    metadata = read_metadata(model)
-    grid = GridSpec.from_dict(metadata["grid"])
+    if next(iter(ImageSource(bag, image_topic, 1)), None) is None:
+        raise NeuroLocError(f"{bag}: the image topic {image_topic} has no messages")
+    if start_node:  # the model the node is to load, checked here first: one line, not the node's log
+        checker = Localizer(model)
+        metadata, grid = checker.metadata, checker.grid
+        del checker
+    else:
+        metadata, _, grid = checked_metadata(model)
     total = rosbag_io.message_counts(bag).get(image_topic) or None
     if max_frames is not None and total is not None:
         total = min(total, max_frames)
@@ -346,7 +375,8 @@ def replay(
     source = ImageSource(bag, image_topic, max_frames)
     try:
         if start_node:
-            node = NodeProcess(node_command(model, image_topic, compressed, lossless), env, out / "node.log")
+            command = node_command(model, image_topic, compressed, lossless, gate)
+            node = NodeProcess(command, env, out / "node.log")
         client = LiveClient(domain, image_topic, compressed)
         print(f"waiting for neuroloc_node (domain {domain}) to serve {image_topic} ...", file=sys.stderr)
         wait_connected(client, node, START_TIMEOUT_S)
@@ -374,7 +404,7 @@ def replay(
     live.update({"rate": rate, "lossless": lossless, "node_started": start_node, "node_exit_code": exit_code})
     live["ros_domain_id"] = domain
     (out / "live.json").write_text(json.dumps(live, indent=2) + "\n")
-    predictions, latency_ms = served_frames(sent, client.received, grid)
+    predictions, latency_ms, kept = served_frames(sent, client.received, grid)
     meta = {
         **model_meta(model, metadata),
         "bag": str(bag),
@@ -396,6 +426,7 @@ def replay(
         meta=meta,
         max_gap_ns=round(max_gap_ms * 1e6),
         extra={"latency_ms": latency_ms},
+        gating=(gate, kept),
     )
     return ReplayResult(summary, live, source.damage)
 
@@ -455,6 +486,7 @@ def run_replay(args: argparse.Namespace) -> ReplayResult:
         start_node=args.start_node,
         max_frames=args.max_frames,
         max_gap_ms=args.max_gap_ms,
+        gate=gate_settings(args),
         progress=not args.quiet,
     )
     print(format_live(result.live))

@@ -1,5 +1,6 @@
 """`neuroloc bag-eval`: report, prediction bag, stamp matching and bad input, on real bags."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -228,3 +229,28 @@ def test_max_gap_must_be_finite_and_positive(tmp_path: Path, tiny_model: Path, g
     with pytest.raises(SystemExit) as stop:
         main(["bag-eval", str(bag), "--model", str(tiny_model), "--max-gap-ms", gap])
     assert stop.value.code == 2
+
+
+def test_gating_reports_accuracy_before_and_after_the_nodes_gate(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    bag, model = root / "bags" / "demo", root / "models" / "demo.pt"
+    args = ["bag-eval", str(bag), "--model", str(model), "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "off"), "--max-jump-m", "0", "--max-jump-deg", "0"]) == 0
+    off = json.loads((tmp_path / "off" / "report.json").read_text())["meta"]["gating"]
+    assert off["kept_share"] == 1.0
+    assert off["kept"] == off["all"]
+    tight = ["--max-jump-m", "0.05", "--max-speed-mps", "0.1", "--max-jump-deg", "0"]
+    assert main([*args, "--out", str(tmp_path / "tight"), *tight]) == 0
+    gating = json.loads((tmp_path / "tight" / "report.json").read_text())["meta"]["gating"]
+    assert 0.0 < gating["kept_share"] < 1.0
+    assert gating["settings"]["max_jump_m"] == 0.05
+    assert gating["all"] == off["all"]
+    assert gating["kept"]["frames"] == round(gating["kept_share"] * gating["all"]["frames"])
+
+
+@pytest.mark.parametrize("value", ["-1", "nan", "inf", "far"])
+def test_bad_gate_values_are_usage_errors(tmp_path, value, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["bag-eval", str(tmp_path), "--model", "m.pt", "--max-jump-m", value])
+    assert exit_info.value.code == 2
+    assert "--max-jump-m" in capsys.readouterr().err

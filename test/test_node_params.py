@@ -1,6 +1,8 @@
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
+import yaml
 
 from neuroloc_ros.node.params import (
     FALLBACK_COVARIANCE_DIAGONAL,
@@ -56,3 +58,14 @@ def test_covariance_parameter_wins():
 def test_bad_values_raise_with_a_reason(name, value, reason):
     with pytest.raises(ValueError, match=reason):
         NodeSettings.from_values(defaults() | {name: value})
+
+
+def test_every_parameter_is_documented_in_the_readme_and_the_example_file():
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    example = yaml.safe_load((root / "config" / "neuroloc.yaml").read_text())["neuroloc"]["ros__parameters"]
+    for spec in parameter_specs():
+        assert f"| `{spec.name}` |" in readme, spec.name
+        if spec.name != "model_path":  # the example leaves the bundled model
+            assert spec.name in example, spec.name
+            assert type(example[spec.name]) is type(spec.default), spec.name

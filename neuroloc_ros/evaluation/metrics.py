@@ -138,6 +138,45 @@ def error_summary(position_err: np.ndarray, rotation_err: np.ndarray) -> dict[st
     }
 
 
+def gating_summary(
+    position_err: np.ndarray, rotation_err: np.ndarray, accepted: np.ndarray
+) -> dict[str, Any]:
+    """The share of frames a gate kept, and median / 95th-percentile errors of all frames and of those."""
+
+    def stats(keep: np.ndarray) -> dict[str, float | int] | None:
+        if not keep.any():
+            return None
+        p, r = position_err[keep], rotation_err[keep]
+        return {
+            "frames": int(keep.sum()),
+            "median_position_m": float(np.median(p)),
+            "p95_position_m": float(np.percentile(p, 95)),
+            "median_rotation_deg": float(np.median(r)),
+            "p95_rotation_deg": float(np.percentile(r, 95)),
+        }
+
+    accepted = np.asarray(accepted, dtype=bool)
+    return {
+        "kept_share": float(accepted.mean()) if len(accepted) else 0.0,
+        "all": stats(np.ones_like(accepted)),
+        "kept": stats(accepted),
+    }
+
+
+def format_gating(gating: dict[str, Any]) -> str:
+    """One line: the share kept and the error of all frames -> the kept ones."""
+    all_, kept = gating["all"], gating["kept"]
+    if kept is None:
+        return f"gating: kept none of {all_['frames']} frames"
+    return (
+        f"gating: kept {100 * gating['kept_share']:.1f} % of {all_['frames']} frames; position median "
+        f"{all_['median_position_m']:.3f} -> {kept['median_position_m']:.3f} m, p95 "
+        f"{all_['p95_position_m']:.3f} -> {kept['p95_position_m']:.3f} m; rotation median "
+        f"{all_['median_rotation_deg']:.2f} -> {kept['median_rotation_deg']:.2f} deg, p95 "
+        f"{all_['p95_rotation_deg']:.2f} -> {kept['p95_rotation_deg']:.2f} deg"
+    )
+
+
 def summarize(frames: FrameResults) -> dict[str, Any]:
     """Every metric of one method on one scene (see the module docstring); JSON-able."""
     position_err, rotation_err = per_frame_errors(frames)

@@ -119,12 +119,13 @@ def load_resnet_weights(encoder: ResNetEncoder, file: Path) -> int:
 
     Missing or unexpected keys and shape mismatches raise NeuroLocError naming the file.
     """
-    try:
-        state = torch.load(file, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise NeuroLocError(f"{file}: no such backbone weight file") from None
-    except Exception as exc:
-        raise NeuroLocError(f"{file}: not a readable torch state dict ({type(exc).__name__})") from None
+    from neuroloc_ros.checkpoint import read_torch_file
+
+    if Path(file).is_dir():
+        raise NeuroLocError(f"{file}: is a directory, not a backbone weight file")
+    if not Path(file).is_file():
+        raise NeuroLocError(f"{file}: no such backbone weight file")
+    state = read_torch_file(file, "torch state dict")
     if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
         state = state["state_dict"]
     if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):

@@ -17,7 +17,7 @@ import numpy as np
 
 from msg_adapters.pose import rotation_error_deg
 
-__all__ = ["Gate", "GateSettings", "Verdict"]
+__all__ = ["Gate", "GateSettings", "Verdict", "gate_trajectory"]
 
 
 class GateSettings(NamedTuple):
@@ -82,3 +82,19 @@ class Gate:
                 )
         self._anchor = (stamp_s, np.array(position, dtype=np.float64), np.array(wxyz, dtype=np.float64))
         return Verdict(True)
+
+
+def gate_trajectory(
+    settings: GateSettings,
+    stamps_ns: np.ndarray,
+    position_N3: np.ndarray,
+    wxyz_N4: np.ndarray,
+    confidence_N: np.ndarray | None = None,
+) -> np.ndarray:
+    """(N,) bool: which frames the node's gate accepts when they arrive in stamp order."""
+    gate, accepted = Gate(), np.zeros(len(stamps_ns), dtype=bool)
+    for i in np.argsort(stamps_ns, kind="stable"):
+        confidence = None if confidence_N is None else float(confidence_N[i])
+        verdict = gate.check(settings, float(stamps_ns[i]) * 1e-9, position_N3[i], wxyz_N4[i], confidence)
+        accepted[i] = verdict.accepted
+    return accepted

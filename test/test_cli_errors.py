@@ -1,0 +1,179 @@
+"""Bad input to the `neuroloc` CLI, run as a real process: exit 2, one stderr line naming the problem.
+
+No traceback and no warning (torch's included) may reach stderr before that line.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+NEUROLOC = str(Path(sys.executable).parent / "neuroloc")
+IMAGE_TOPIC = "/camera/image_raw"
+
+
+class Pickled:
+    """An arbitrary object: a checkpoint holding it must be refused, not unpickled."""
+
+
+class RunsCode:
+    """Unpickling this would create the file `marker`."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple:
+        return (Path.touch, (self.marker,))
+
+
+@pytest.fixture(scope="module")
+def bad(tmp_path_factory: pytest.TempPathFactory, damaged_models: dict[str, Path], tiny_model: Path) -> dict:
+    """Named bad inputs (files, folders, bags); "tiny" and the damaged models from conftest too."""
+    import torch
+
+    from neuroloc_ros import rosbag_io
+    from neuroloc_ros.export import METADATA_FILE, read_metadata
+
+    folder = tmp_path_factory.mktemp("bad_inputs")
+    files: dict = {"tiny": tiny_model, **damaged_models, "folder": folder / "a_folder"}
+    files["folder"].mkdir()
+    files["missing"] = folder / "missing.pt"
+    files["empty"] = folder / "empty.pt"
+    files["empty"].write_bytes(b"")
+    files["text"] = folder / "text.pt"
+    files["text"].write_text("hello, not a model\n")
+    files["binary"] = folder / "binary.yaml"
+    files["binary"].write_bytes(bytes(range(256)) * 4)
+    files["raw_dict"] = folder / "raw_dict.pt"
+    torch.save({"weights": torch.zeros(3), "epoch": 3}, files["raw_dict"])
+    files["object"] = folder / "object.pt"
+    torch.save({"model": Pickled()}, files["object"])
+    files["marker"] = folder / "unpickled"
+    files["runs_code"] = folder / "runs_code.pt"
+    torch.save({"x": RunsCode(files["marker"])}, files["runs_code"])
+    files["linear_weights"] = folder / "linear_weights.pth"
+    torch.save(torch.nn.Linear(2, 2).state_dict(), files["linear_weights"])
+    metadata = read_metadata(tiny_model)
+    del metadata["grid"]
+    files["no_grid"] = folder / "no_grid.pt"
+    module = torch.jit.load(str(tiny_model))
+    torch.jit.save(module, str(files["no_grid"]), _extra_files={METADATA_FILE: json.dumps(metadata)})
+    files["bag"] = folder / "two_images"
+    files["no_images"] = folder / "no_images"
+    for bag, frames in ((files["bag"], 2), (files["no_images"], 0)):
+        with rosbag_io.BagWriter(bag, "mcap") as writer:
+            writer.add_topic(IMAGE_TOPIC, rosbag_io.IMAGE)
+            for k in range(frames):
+                rgb = np.full((48, 64, 3), 40 * k, np.uint8)
+                stamp = 1_700_000_000_000_000_000 + k * 100_000_000
+                writer.write(IMAGE_TOPIC, stamp, rosbag_io.image_msg(rgb, stamp, "camera"))
+    return files
+
+
+SMALL_TRAIN = ("--backbone", "resnet18", "--feat-dim", "64", "--input-size", "32", "--epochs", "1")
+
+# (command with {name} placeholders for `bad` entries and {scene}, {out}; what the line must say)
+CASES = {
+    "eval_no_input_size": (
+        "eval {no_input_size} 7scenes {scene} --out {out} --quiet",
+        "{no_input_size}: metadata input_size None is not an integer >= 32",
+    ),
+    "bag_eval_not_neuroloc": (
+        "bag-eval {bag} --model {linear} --out {out} --quiet",
+        "{linear}: not a NeuroLoc module",
+    ),
+    "bag_eval_gap_nan": (
+        "bag-eval {bag} --model {tiny} --max-gap-ms nan --out {out}",
+        "argument --max-gap-ms: 'nan' must be a finite number",
+    ),
+    "bag_eval_gap_negative": (
+        "bag-eval {bag} --model {tiny} --max-gap-ms -5 --out {out}",
+        "argument --max-gap-ms: '-5' must be a finite number > 0",
+    ),
+    "train_binary_config": (
+        "train 7scenes {scene} --config {binary} --out {out} --quiet",
+        "{binary}: not a text file",
+    ),
+    "export_raw_dict": ("export {raw_dict} -o {out}/x.pt", "{raw_dict}: not a NeuroLoc checkpoint"),
+    "export_object": (
+        "export {object} -o {out}/x.pt",
+        "{object}: not a readable checkpoint (it holds a pickled ",
+    ),
+    "export_runs_code": (
+        "export {runs_code} -o {out}/x.pt",
+        "{runs_code}: not a readable checkpoint (it holds a pickled ",
+    ),
+    "export_torchscript": (
+        "export {tiny} -o {out}/x.pt",
+        "{tiny}: not a readable checkpoint (it is an exported TorchScript model)",
+    ),
+    "export_to_a_folder": (
+        "export --untrained --backbone resnet18 --feat-dim 64 --input-size 32 -o {folder}",
+        "{folder}: is a directory",
+    ),
+    "bag_eval_no_images": (
+        "bag-eval {no_images} --model {tiny} --out {out} --quiet",
+        f"{{no_images}}: the image topic {IMAGE_TOPIC} has no messages",
+    ),
+    "replay_no_images": (
+        "replay {no_images} --model {tiny} --out {out} --quiet",
+        f"{{no_images}}: the image topic {IMAGE_TOPIC} has no messages",
+    ),
+    "train_backbone_mismatch": (
+        "train 7scenes {scene} --pretrained-backbone {linear_weights} --out {out} --quiet "
+        + " ".join(SMALL_TRAIN),
+        "{linear_weights}: not a matching ResNet state dict",
+    ),
+    "train_backbone_torchscript": (
+        "train 7scenes {scene} --pretrained-backbone {tiny} --out {out} --quiet " + " ".join(SMALL_TRAIN),
+        "{tiny}: not a readable torch state dict (it is an exported TorchScript model)",
+    ),
+    "eval_missing_model": ("eval {missing} 7scenes {scene} --out {out}", "{missing}: no such model file"),
+    "eval_text_model": ("eval {text} 7scenes {scene} --out {out}", "{text}: not a TorchScript file"),
+    "bag_eval_folder_model": (
+        "bag-eval {bag} --model {folder} --out {out}",
+        "{folder}: is a directory, not a model file",
+    ),
+    "bag_eval_empty_bag": (
+        "bag-eval {empty} --model {tiny} --out {out}",
+        "{empty}: not a readable ROS 2 bag",
+    ),
+    "replay_not_neuroloc": (
+        "replay {bag} --model {linear} --out {out} --quiet",
+        "{linear}: not a NeuroLoc module",
+    ),
+    "replay_no_grid": ("replay {bag} --model {no_grid} --out {out} --quiet", "{no_grid}: metadata grid spec"),
+    "stability_empty_model": (
+        "stability {empty} 7scenes {scene}",
+        "{empty}: not a TorchScript file",
+    ),
+    "calibrate_text": (
+        "calibrate {text} 7scenes {scene} -o {out}/c.pt --quiet",
+        "{text}: not a readable checkpoint",
+    ),
+    "saliency_folder": (
+        "saliency {folder} {text} -o {out}",
+        "{folder}: is a directory, not a checkpoint file",
+    ),
+    "saliency_empty": ("saliency {empty} {text} -o {out}", "{empty}: not a readable checkpoint (empty"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_is_one_line_naming_it(
+    case: str, bad: dict, synth_scene: Path, tmp_path: Path, ros_domain_module: int
+) -> None:
+    command, expected = CASES[case]
+    names = {**{k: str(v) for k, v in bad.items()}, "scene": str(synth_scene), "out": str(tmp_path / "out")}
+    args = [part.format(**names) for part in command.split()]
+    done = subprocess.run([NEUROLOC, *args], capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1, done.stderr
+    assert expected.format(**names) in lines[0]
+    assert "Traceback" not in done.stderr
+    assert "Warning" not in done.stderr
+    assert not bad["marker"].exists()  # no pickle was run
