@@ -25,6 +25,9 @@ neuroloc:
     # Decoding limits, checked on the header before any pixel is decoded (image bombs).
     max_image_pixels: 16000000
     max_image_aspect_ratio: 10.0
+    # The camera contract: camera_info (beside the image topic) against the model's training camera.
+    adapt_intrinsics: true      # warp differing images to the training camera; false: ERROR in /diagnostics
+    intrinsics_tolerance: 0.01  # served as they are below this (corner shift under the warp / width)
     # Gating: a frame failing a check goes to ~/pose_rejected only, counted in /diagnostics.
     min_confidence: 0.0         # calibrated models only; 0 = off
     max_jump_m: 0.5             # allowed jump from the last accepted pose, plus max_speed_mps x dt; 0 = off

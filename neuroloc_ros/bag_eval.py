@@ -16,7 +16,7 @@ import shutil
 import sys
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,11 +26,14 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from msg_adapters.camera import PinholeCamera
 from neuroloc_ros import rosbag_io
 from neuroloc_ros.argtypes import non_negative_float, positive_float
 from neuroloc_ros.data.matching import match_poses
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.node.camera import CameraContract
 from neuroloc_ros.node.gating import GateSettings, gate_trajectory
+from neuroloc_ros.node.params import DEFAULT_INTRINSICS_TOLERANCE
 
 PREDICTION_TOPIC = "/neuroloc/pose"
 DEFAULT_GT_TOPIC = "/ground_truth/pose"
@@ -102,8 +105,14 @@ class ImageStream:
     yielded and the error is kept in `damage`. Damage before the first image is raised.
     """
 
-    def __init__(self, bag: Path, topic: str, batch_size: int) -> None:
-        self.bag, self.topic, self.batch_size = bag, topic, batch_size
+    def __init__(
+        self,
+        bag: Path,
+        topic: str,
+        batch_size: int,
+        adapt: Callable[[NDArray[np.uint8]], NDArray[np.uint8]] | None = None,
+    ) -> None:
+        self.bag, self.topic, self.batch_size, self.adapt = bag, topic, batch_size, adapt
         self.damage: str | None = None
         self.images = 0
 
@@ -119,6 +128,8 @@ class ImageStream:
                     raise NeuroLocError(
                         f"{self.bag}: {self.topic}: the model takes RGB images; {exc}"
                     ) from None
+                if self.adapt is not None:
+                    rgb = self.adapt(rgb)
                 if images and (rgb.shape != images[0].shape or len(images) == self.batch_size):
                     yield Batch(times, stamps, np.stack(images))
                     times, stamps, images = [], [], []
@@ -368,7 +379,8 @@ def bag_eval(
     uncertainty: dict[str, list[float]] = {}
     bar = tqdm(total=total, desc="bag-eval", unit="img", file=sys.stderr, disable=not progress)
     started = time.perf_counter()
-    stream = ImageStream(bag, image_topic, batch_size)
+    camera = bag_camera(bag, image_topic, localizer.camera)
+    stream = ImageStream(bag, image_topic, batch_size, camera.adapt)
     try:
         for batch in prefetch(stream):
             try:
@@ -402,6 +414,7 @@ def bag_eval(
         "frames_per_second": len(predictions) / seconds if seconds > 0 else None,
         "prediction_bag": str(writer.path),
         "damage": damage,
+        "camera": camera.status(),
     }
     summary = write_outputs(
         out,
@@ -418,6 +431,36 @@ def bag_eval(
         gating=(gate, predictions.gate(gate, uncertainty.get("confidence"))),
     )
     return BagEvalResult(summary, len(predictions), seconds, writer.path, damage)
+
+
+@dataclass
+class BagCamera:
+    """The bag's first CameraInfo held against the model's training camera, as the node does it."""
+
+    contract: CameraContract
+    training: PinholeCamera | None
+    verdicts: dict[str, int] = field(default_factory=dict)
+
+    def adapt(self, rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """The image as the node would serve it (warped to the training camera where it differs)."""
+        rgb, verdict = self.contract.apply(rgb, self.training, True, DEFAULT_INTRINSICS_TOLERANCE)
+        self.verdicts[verdict.status] = self.verdicts.get(verdict.status, 0) + 1
+        return rgb
+
+    def status(self) -> dict[str, int]:
+        """How many images got which camera verdict."""
+        return dict(self.verdicts)
+
+
+def bag_camera(bag: Path, image_topic: str, training: PinholeCamera | None) -> BagCamera:
+    """The camera check of a bag's images for a model; a bad CameraInfo is an error naming it."""
+    contract = CameraContract()
+    info = rosbag_io.first_camera_info(bag, image_topic)
+    if info is not None:
+        problem = contract.update(np.asarray(info[0].k), info[0].width, info[0].height)
+        if problem:
+            raise NeuroLocError(f"{bag}: {rosbag_io.camera_info_topic(image_topic)}: {problem}")
+    return BagCamera(contract, training)
 
 
 def add_bag_arguments(parser: argparse.ArgumentParser) -> None:

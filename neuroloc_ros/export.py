@@ -137,6 +137,7 @@ def _export(
         "pose_stats": pose_stats.to_dict(),
         "grid": grid.to_dict(),
         "dataset": dataset,
+        "camera": dataset.get("camera"),
         "validation": validation,
         "uncertainty": uncertainty,
     }
@@ -252,6 +253,17 @@ def _cmd_export(args: argparse.Namespace) -> int:
         from neuroloc_ros.checkpoint import load_checkpoint
 
         ckpt = load_checkpoint(args.checkpoint)
+        if args.camera_from is not None:
+            from dataclasses import replace
+
+            from neuroloc_ros.data import open_dataset
+
+            camera = open_dataset(args.camera_from[0], args.camera_from[1]).camera()
+            if camera is None:
+                raise NeuroLocError(
+                    f"{args.camera_from[1]}: the {args.camera_from[0]} dataset records no intrinsics"
+                )
+            ckpt = replace(ckpt, dataset={**ckpt.dataset, "camera": camera.to_dict()})
         out = export_checkpoint(ckpt, args.output, args.precision, source=str(args.checkpoint))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
     return 0
@@ -273,6 +285,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("checkpoint", nargs="?", type=Path, metavar="CHECKPOINT", help="training checkpoint")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .pt file")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="bf16: bfloat16, channels-last")
+    p.add_argument(
+        "--camera-from",
+        nargs=2,
+        metavar=("FORMAT", "ROOT"),
+        help="record this dataset's camera (for checkpoints trained before training recorded it)",
+    )
     p.add_argument("--untrained", action="store_true", help="random weights (tests, benchmarks)")
     p.add_argument("--variant", choices=VARIANTS, default=defaults.variant, help="with --untrained")
     p.add_argument("--backbone", choices=BACKBONES, default=defaults.backbone, help="with --untrained")

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from msg_adapters.camera import CameraInfoError, PinholeCamera
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.export import read_metadata, weights_sha256
 from neuroloc_ros.model.grid import GridSpec
@@ -59,6 +60,19 @@ def model_meta(path: Path, metadata: dict[str, Any], sha256: str | None = None) 
     }
 
 
+def training_camera(path: Path, metadata: dict[str, Any]) -> PinholeCamera | None:
+    """The camera the model was trained with, from its metadata (None: not recorded)."""
+    recorded = metadata.get("camera")
+    if recorded is None:
+        return None
+    if not isinstance(recorded, dict):
+        raise NeuroLocError(f"{path}: metadata camera {recorded!r} is not a mapping")
+    try:
+        return PinholeCamera.from_dict(recorded)
+    except CameraInfoError as exc:
+        raise NeuroLocError(f"{path}: metadata {exc}") from None
+
+
 def checked_metadata(path: Path) -> tuple[dict[str, Any], int, GridSpec]:
     """An exported file's metadata with its input size and grid, checked without loading the model."""
     metadata: dict[str, Any] = read_metadata(path)
@@ -69,6 +83,7 @@ def checked_metadata(path: Path) -> tuple[dict[str, Any], int, GridSpec]:
         grid = GridSpec.from_dict(metadata.get("grid") or {})
     except NeuroLocError as exc:
         raise NeuroLocError(f"{path}: metadata {exc}") from None
+    training_camera(path, metadata)
     return metadata, size, grid
 
 
@@ -78,6 +93,7 @@ class Localizer:
     def __init__(self, path: Path, device: str = "cpu", num_threads: int | None = None) -> None:
         self.path = Path(path)
         self.metadata, self.input_size, self.grid = checked_metadata(self.path)
+        self.camera = training_camera(self.path, self.metadata)
         self.sha256 = file_sha256(self.path)
         if num_threads is not None:
             torch.set_num_threads(num_threads)

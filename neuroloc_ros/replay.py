@@ -95,6 +95,7 @@ def node_command(
         "-p", f"image_qos:={'reliable' if lossless else 'sensor_data'}",
         "-p", "online_memory:=false",
         "-r", f"{input_name}:={image_topic}",
+        "-r", f"camera_info:={rosbag_io.camera_info_topic(image_topic)}",
         *(a for name, value in gate._asdict().items() for a in ("-p", f"{name}:={float(value)}")),
     ]  # fmt: skip
 
@@ -102,12 +103,12 @@ def node_command(
 class LiveClient:
     """The replaying side in ROS: the image publisher and the pose / grid-cell subscriptions."""
 
-    def __init__(self, domain_id: int, image_topic: str, compressed: bool) -> None:
+    def __init__(self, domain_id: int, image_topic: str, compressed: bool, camera_info: bytes | None) -> None:
         import rclpy
         from geometry_msgs.msg import PoseStamped
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import CompressedImage, Image
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image
         from visualization_msgs.msg import Marker
 
         self.context = rclpy.Context()
@@ -117,6 +118,11 @@ class LiveClient:
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.publisher = self.node.create_publisher(
             CompressedImage if compressed else Image, image_topic, QoSProfile(depth=10)
+        )
+        # The bag's first CameraInfo, sent with every image as a camera driver does.
+        self.camera_info = camera_info
+        self.camera_info_publisher = self.node.create_publisher(
+            CameraInfo, rosbag_io.camera_info_topic(image_topic), QoSProfile(depth=1)
         )
         self.poses = self.node.create_subscription(PoseStamped, POSE_TOPIC, self._on_pose, reliable)
         self.rejected = self.node.create_subscription(
@@ -255,6 +261,8 @@ def publish_bag(
             due = start_wall + (bag_time - first_bag_time) / 1e9 / rate
             time.sleep(max(0.0, due - time.monotonic()))
         sent.append(Sent(bag_time, stamp, time.monotonic()))
+        if client.camera_info is not None:
+            client.camera_info_publisher.publish(client.camera_info)
         client.publisher.publish(raw)
         if lossless:
             client.wait_for_pose(stamp, LOSSLESS_TIMEOUT_S)
@@ -377,7 +385,8 @@ def replay(
         if start_node:
             command = node_command(model, image_topic, compressed, lossless, gate)
             node = NodeProcess(command, env, out / "node.log")
-        client = LiveClient(domain, image_topic, compressed)
+        info = rosbag_io.first_camera_info(bag, image_topic)
+        client = LiveClient(domain, image_topic, compressed, None if info is None else info[1])
         print(f"waiting for neuroloc_node (domain {domain}) to serve {image_topic} ...", file=sys.stderr)
         wait_connected(client, node, START_TIMEOUT_S)
         bar = tqdm(total=total, desc="replay", unit="img", file=sys.stderr, disable=not progress)

@@ -241,6 +241,21 @@ def iter_raw(
             yield timestamp, connection.msgtype, bytes(raw)
 
 
+def camera_info_topic(image_topic: str) -> str:
+    """The CameraInfo topic beside an image topic (image_transport's convention): <namespace>/camera_info."""
+    return image_topic.rsplit("/", 1)[0] + "/camera_info"
+
+
+def first_camera_info(path: str | Path, image_topic: str) -> tuple[object, bytes] | None:
+    """The first CameraInfo beside `image_topic`, deserialised and as raw CDR; None if the bag has none."""
+    topic = camera_info_topic(image_topic)
+    if bag_topics(path).get(topic) != CAMERA_INFO:
+        return None
+    for _, msgtype, raw in iter_raw(path, topic):
+        return typestore().deserialize_cdr(raw, msgtype), raw
+    return None
+
+
 def iter_messages(
     path: str | Path, topic: str, start_ns: int | None = None, stop_ns: int | None = None
 ) -> Iterator[tuple[int, object]]:

@@ -324,5 +324,5 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument("--rounds", type=int, default=20, help="timed bare-model runs (default 20)")
     p.add_argument("--threads", type=int, default=1, help="torch threads, node and bare model (default 1)")
     p.add_argument("--plot", type=Path, help="also write a latency histogram PNG here")
-    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the run (default 150 + pid % 80)")
+    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the run (default 150 + pid %% 80)")
     p.set_defaults(func=_cmd)

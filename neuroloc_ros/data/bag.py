@@ -22,12 +22,8 @@ __all__ = ["BagDataset", "PoseMatch", "load", "match_poses"]
 
 
 def _camera_matrix(bag: Path, image_topic: str) -> NDArray[np.float64] | None:
-    info_topic = image_topic.rsplit("/", 1)[0] + "/camera_info"
-    if rosbag_io.bag_topics(bag).get(info_topic) != rosbag_io.CAMERA_INFO:
-        return None
-    for _, msg in rosbag_io.iter_messages(bag, info_topic):
-        return np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
-    return None
+    info = rosbag_io.first_camera_info(bag, image_topic)
+    return None if info is None else np.asarray(info[0].k, dtype=np.float64).reshape(3, 3)
 
 
 class BagDataset(PoseDataset):

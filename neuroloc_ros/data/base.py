@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from msg_adapters.camera import CameraInfoError, PinholeCamera
 from msg_adapters.pose import canonical, matrix_to_quat
 from neuroloc_ros.errors import NeuroLocError
 
@@ -100,6 +101,22 @@ class PoseDataset:
         for frame in self.frames:
             counts[frame.sequence] = counts.get(frame.sequence, 0) + 1
         return counts
+
+    def camera(self) -> PinholeCamera | None:
+        """The camera of the images, or None when no frame has a K.
+
+        The median K of the frames that have one, at the size of the first such frame's image (the
+        one image this reads).
+        """
+        with_k = [i for i, f in enumerate(self.frames) if f.intrinsics is not None]
+        if not with_k:
+            return None
+        k = np.median(np.stack([self.frames[i].intrinsics for i in with_k]), axis=0)
+        height, width = self.load_image(with_k[0]).shape[:2]
+        try:
+            return PinholeCamera.from_k(k, width, height)
+        except CameraInfoError as exc:
+            raise NeuroLocError(f"{self.root}: the {self.name} intrinsics are unusable ({exc})") from None
 
     def describe(self) -> dict[str, object]:
         """Frames, sequences, position bounds and pose mean / standard deviation (reads no image)."""

@@ -15,6 +15,7 @@ from visualization_msgs.msg import Marker
 
 from msg_adapters.pose import compose, wxyz_to_xyzw, xyzw_to_wxyz
 from neuroloc_ros.inference import Prediction
+from neuroloc_ros.node.camera import CameraVerdict
 from neuroloc_ros.node.params import NodeSettings, covariance_diagonal
 from neuroloc_ros.node.serving import ServingModel
 from neuroloc_ros.node.stats import StatsSnapshot
@@ -116,14 +117,26 @@ def grid_marker(header: Header, prediction: Prediction, cell_size: tuple[float, 
 
 
 def diagnostic_status(  # noqa: PLR0917 (the status's parts, in DiagnosticStatus's order)
-    name: str, hardware_id: str, state: str, snap: StatsSnapshot, values: dict[str, Any], loaded: bool
+    name: str,
+    hardware_id: str,
+    state: str,
+    snap: StatsSnapshot,
+    values: dict[str, Any],
+    loaded: bool,
+    camera: CameraVerdict | None = None,
 ) -> DiagnosticStatus:
-    """The node's one status: ERROR without a model or while every frame fails, WARN when not active."""
+    """The node's one status.
+
+    ERROR without a model, while every frame fails, or while the camera does not fit the model;
+    WARN when not active.
+    """
     status = DiagnosticStatus(name=name, hardware_id=hardware_id)
     if not loaded:
         status.level, status.message = DiagnosticStatus.ERROR, f"no model loaded ({state})"
     elif snap.window_failed and not snap.window_served:
         status.level, status.message = DiagnosticStatus.ERROR, f"every frame fails: {snap.last_error}"
+    elif camera is not None and camera.error:
+        status.level, status.message = DiagnosticStatus.ERROR, f"camera: {camera.status}"
     elif state != "active":
         status.level, status.message = DiagnosticStatus.WARN, state
     else:
@@ -138,6 +151,8 @@ def diagnostic_status(  # noqa: PLR0917 (the status's parts, in DiagnosticStatus
         "rejected": snap.rejected,
         "failed": snap.failed,
         "gated": snap.gated,
+        "camera_info_rejected": snap.camera_info_rejected,
+        "camera": camera.status if camera is not None else "no frame yet",
         "latency_mean_ms": f"{snap.latency_mean_ms:.2f}",
         "latency_max_ms": f"{snap.latency_max_ms:.2f}",
         "last_error": snap.last_error,

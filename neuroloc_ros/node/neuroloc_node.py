@@ -15,6 +15,7 @@ import time
 from dataclasses import asdict
 from typing import Any
 
+import numpy as np
 import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
@@ -28,7 +29,7 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_system_default
-from sensor_msgs.msg import CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header, Int32
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
@@ -37,6 +38,7 @@ from msg_adapters.image import ImageConversionError, compressed_to_rgb, image_to
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.inference import Prediction
 from neuroloc_ros.node import messages
+from neuroloc_ros.node.camera import CameraContract, CameraVerdict
 from neuroloc_ros.node.gating import Gate
 from neuroloc_ros.node.params import (
     MODEL_PARAMETERS,
@@ -61,6 +63,7 @@ IMAGE_QOS_PROFILES = {
     "system_default": qos_profile_system_default,
 }
 POSE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+CAMERA_INFO_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 LATCHED_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
@@ -101,6 +104,9 @@ class NeuroLocNode(LifecycleNode):
         self._slot: FrameSlot[Image | CompressedImage] = FrameSlot()
         self._collector = FrameCollector()
         self._gate = Gate()
+        self._camera = CameraContract()
+        self._camera_verdict: CameraVerdict | None = None
+        self._camera_info_subscription: Any = None
         self._worker: threading.Thread | None = None
         self._subscription: Any = None
         self._outputs: dict[str, Any] = {}
@@ -225,9 +231,10 @@ class NeuroLocNode(LifecycleNode):
         self._stop_serving()
 
     def _stop_serving(self) -> None:
-        if self._subscription is not None:
-            self.destroy_subscription(self._subscription)
-            self._subscription = None
+        for subscription in (self._subscription, self._camera_info_subscription):
+            if subscription is not None:
+                self.destroy_subscription(subscription)
+        self._subscription = self._camera_info_subscription = None
         self._collector.close()
         self._slot.close()
         if self._worker is not None:
@@ -236,6 +243,8 @@ class NeuroLocNode(LifecycleNode):
 
     def _announce(self, model: ServingModel, what: str) -> None:
         self.get_logger().info(f"{what}: {model.path} (sha256 {model.localizer.sha256[:12]})")
+        if model.camera is None:
+            self.get_logger().info("the model records no training camera: camera_info is not checked")
         if not model.has_uncertainty:
             self.get_logger().info(
                 "the model has no calibrated uncertainty: constant covariance, min_confidence unused"
@@ -244,12 +253,16 @@ class NeuroLocNode(LifecycleNode):
     # --- input --------------------------------------------------------------------------------
 
     def _subscribe(self) -> None:
-        if self._subscription is not None:
-            self.destroy_subscription(self._subscription)
+        for subscription in (self._subscription, self._camera_info_subscription):
+            if subscription is not None:
+                self.destroy_subscription(subscription)
         compressed = self.settings.input_transport == "compressed"
         # image_transport's convention: the compressed topic is <image>/compressed of the *resolved*
-        # image name, so one remap (-r image:=/cam) moves both transports.
+        # image name and camera_info its sibling, so one remap (-r image:=/cam/image) moves all three.
         image = self.resolve_topic_name("image")
+        self._camera_info_subscription = self.create_subscription(
+            CameraInfo, f"{image.rsplit('/', 1)[0]}/camera_info", self._on_camera_info, CAMERA_INFO_QOS
+        )
         self._subscription = self.create_subscription(
             CompressedImage if compressed else Image,
             f"{image}/compressed" if compressed else image,
@@ -259,6 +272,14 @@ class NeuroLocNode(LifecycleNode):
 
     def _on_image(self, msg: Image | CompressedImage) -> None:
         self.stats.received(self._slot.put(msg))
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        problem = self._camera.update(np.asarray(msg.k), msg.width, msg.height)
+        if problem:
+            self.stats.camera_info_rejected(problem)
+            self.get_logger().warning(
+                f"camera_info ignored: {problem}", throttle_duration_sec=WARN_THROTTLE_S
+            )
 
     def _work(self, slot: FrameSlot[Image | CompressedImage]) -> None:
         """Worker loop: newest frame -> RGB -> model -> gate -> outputs, at most max_rate_hz."""
@@ -300,6 +321,9 @@ class NeuroLocNode(LifecycleNode):
             model = self._model
             if model is None:
                 return
+            rgb, self._camera_verdict = self._camera.apply(
+                rgb, model.camera, self.settings.adapt_intrinsics, self.settings.intrinsics_tolerance
+            )
             prediction = model.localizer.predict(rgb)
         self._publish(msg.header.stamp, prediction, model, started)
 
@@ -348,6 +372,7 @@ class NeuroLocNode(LifecycleNode):
                 "model_sha256": model.localizer.sha256 if model else "",
             },
             loaded=model is not None,
+            camera=self._camera_verdict,
         )
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()

@@ -16,6 +16,7 @@ from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.resources import bundled
 
 __all__ = [
+    "DEFAULT_INTRINSICS_TOLERANCE",
     "FALLBACK_COVARIANCE_DIAGONAL",
     "MODEL_COVARIANCE",
     "MODEL_PARAMETERS",
@@ -37,6 +38,9 @@ IDENTITY_EXTRINSIC = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 MODEL_COVARIANCE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 # 1 m standard deviation per axis, 0.3 rad (about 17 deg) per axis.
 FALLBACK_COVARIANCE_DIAGONAL = (1.0, 1.0, 1.0, 0.09, 0.09, 0.09)
+
+# The default intrinsics_tolerance: 1 % of the image width.
+DEFAULT_INTRINSICS_TOLERANCE = 0.01
 
 # Parameters whose change means loading (and test-running) a model before it is swapped in.
 MODEL_PARAMETERS = frozenset({"model_path", "device", "num_threads"})
@@ -106,6 +110,19 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
             limits.max_aspect_ratio,
             "images whose long side / short side is larger are rejected",
             (1.0, 1000.0),
+        ),
+        ParameterSpec(
+            "adapt_intrinsics",
+            True,
+            "warp images whose camera_info differs from the training camera to it (false: serve "
+            "them as they are, with an ERROR in /diagnostics)",
+        ),
+        ParameterSpec(
+            "intrinsics_tolerance",
+            DEFAULT_INTRINSICS_TOLERANCE,
+            "the largest difference from the training camera served as it is: how far a corner of "
+            "the image moves under the warp, as a share of its width",
+            (0.0, 1.0),
         ),
         ParameterSpec(
             "min_confidence",
@@ -203,6 +220,8 @@ class NodeSettings:
     publish_grid: bool
     max_image_pixels: int
     max_image_aspect_ratio: float
+    adapt_intrinsics: bool
+    intrinsics_tolerance: float
     min_confidence: float
     max_jump_m: float
     max_jump_deg: float
@@ -247,6 +266,8 @@ class NodeSettings:
             publish_grid=bool(values["publish_grid"]),
             max_image_pixels=int(numbers["max_image_pixels"]),
             max_image_aspect_ratio=numbers["max_image_aspect_ratio"],
+            adapt_intrinsics=bool(values["adapt_intrinsics"]),
+            intrinsics_tolerance=numbers["intrinsics_tolerance"],
             min_confidence=numbers["min_confidence"],
             max_jump_m=numbers["max_jump_m"],
             max_jump_deg=numbers["max_jump_deg"],

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from msg_adapters.camera import PinholeCamera
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.inference import Localizer
 from neuroloc_ros.node.params import NodeSettings
@@ -20,6 +21,11 @@ class ServingModel:
 
     localizer: Localizer
     path: str
+
+    @property
+    def camera(self) -> PinholeCamera | None:
+        """The camera the model was trained with (None: not recorded)."""
+        return self.localizer.camera
 
     @property
     def has_uncertainty(self) -> bool:

@@ -20,6 +20,7 @@ class StatsSnapshot:
     rejected: int
     failed: int
     gated: int
+    camera_info_rejected: int
     input_rate_hz: float
     output_rate_hz: float
     latency_mean_ms: float
@@ -36,7 +37,15 @@ class NodeStats:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._totals = {"received": 0, "served": 0, "dropped": 0, "rejected": 0, "failed": 0, "gated": 0}
+        self._totals = {
+            "received": 0,
+            "served": 0,
+            "dropped": 0,
+            "rejected": 0,
+            "failed": 0,
+            "gated": 0,
+            "camera_info_rejected": 0,
+        }
         self._gated_by: Counter[str] = Counter()
         self._window_start = time.monotonic()
         self._window_received = 0
@@ -65,6 +74,12 @@ class NodeStats:
             self._totals["gated"] += 1
             self._gated_by[check] += 1
             self.last_gated = reason
+
+    def camera_info_rejected(self, reason: str) -> None:
+        """A CameraInfo that was ignored (the last good one stays)."""
+        with self._lock:
+            self._totals["camera_info_rejected"] += 1
+            self.last_error = f"camera_info ignored: {reason}"
 
     def rejected(self, reason: str) -> None:
         """A message that is not a usable image."""

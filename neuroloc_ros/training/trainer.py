@@ -166,6 +166,7 @@ class Trainer:
             "split": train_set.split,
             "frames": len(train_idx),
             "validation": cfg.validation,
+            "camera": camera.to_dict() if (camera := train_set.camera()) is not None else None,
         }
         torch.manual_seed(cfg.seed)
         self.net = build_model(cfg.model)
