@@ -279,6 +279,9 @@ def test_invalid_transitions_by_id_are_refused_and_shutdown_exits_0(ros_domain, 
     probe = Probe(ros_domain)
     try:
         assert probe.diag()["state"] == "unconfigured"
+        answer = probe.relocalize()
+        assert not answer.success
+        assert "the node is unconfigured, not active" in answer.message
         assert not probe.transition(Transition.TRANSITION_ACTIVATE)  # before configure
         assert not probe.transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
         assert probe.diag()["state"] == "unconfigured"
@@ -300,3 +303,41 @@ def test_invalid_transitions_by_id_are_refused_and_shutdown_exits_0(ros_domain, 
     assert "Traceback" not in output
     assert "unknown parameter 'max_jump'" in output
     assert "not valid in state unconfigured" in output
+
+
+def test_sigint_ends_an_unconfigured_node_within_2_s(ros_domain, tiny_model):
+    proc = start_node("-p", f"model_path:={tiny_model}", "-p", "autostart:=false")
+    probe = Probe(ros_domain)
+    try:
+        assert probe.diag()["state"] == "unconfigured"
+        proc.send_signal(signal.SIGINT)
+        assert wait_exit(proc, 10) < SHUTDOWN_S
+    finally:
+        probe.close()
+        output = stop_node(proc)
+    assert proc.returncode == 0, output
+
+
+def test_initial_pose_on_start_relocalizes_once_after_activation(ros_domain, tiny_model):
+    proc = start_node("-p", f"model_path:={tiny_model}", "-p", "initial_pose_on_start:=true")
+    probe = Probe(ros_domain)
+    received: list[PoseWithCovarianceStamped] = []
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    probe.node.create_subscription(PoseWithCovarianceStamped, "/initialpose", received.append, qos)
+    stop = threading.Event()
+    rgb = scene(21)
+    try:
+        probe.wait_active()
+        sender = threading.Thread(target=keep_sending, args=(probe, [rgb], stop))
+        sender.start()
+        wait_until(lambda: bool(received), what="the start-up /initialpose")
+        stop.set()
+        sender.join()
+        p = received[0].pose.pose.position
+        np.testing.assert_allclose([p.x, p.y, p.z], Localizer(tiny_model).predict(rgb).position[0], atol=1e-4)
+    finally:
+        stop.set()
+        probe.close()
+        output = stop_node(proc)
+    assert "initial pose on start: published /initialpose" in output
+    assert len(received) == 1

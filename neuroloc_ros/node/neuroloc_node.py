@@ -408,6 +408,9 @@ class NeuroLocNode(LifecycleNode):
         return response
 
     def _initial_pose(self) -> None:
+        slot = self._slot
+        while self.state != "active" and not slot.closed:  # started from on_activate: "activating"
+            time.sleep(0.05)
         self._log_relocalization("initial pose on start", self._relocalize())
 
     def _log_relocalization(self, what: str, result: Relocalization | str) -> None:
