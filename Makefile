@@ -31,6 +31,7 @@ bench: setup
 	$(VENV)/bin/neuroloc bench train
 	$(VENV)/bin/neuroloc bench node
 	$(VENV)/bin/neuroloc bench bag
+	$(VENV)/bin/neuroloc bench soak --minutes 10
 
 # Re-resolve requirements.in and pin every wheel with its sha256.
 lock: setup
