@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test lint demo bench lock clean
+.PHONY: setup test test-fast lint demo bench lock clean
 
 setup: $(STAMP)
 
@@ -17,6 +17,11 @@ $(STAMP): requirements.lock setup.py setup.cfg package.xml
 test: setup
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q test
+
+# The fast tier: no DDS, no training (markers `ros` and `train`, see pyproject.toml).
+test-fast: setup
+	$(PY) -m ruff check .
+	$(PY) -m pytest -q -m "not ros and not train" test
 
 lint: setup
 	$(PY) -m ruff check .

@@ -11,6 +11,16 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 DOMAIN_LOCKS = Path("/tmp/neuroloc_ros_domains")
 
+ROS_FIXTURES = frozenset({"ros_domain", "ros_domain_module"})
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test that starts ROS (it claims a domain) as `ros`; `make test-fast` skips them."""
+    for item in items:
+        if ROS_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.ros)
+
+
 # Every process a test starts inherits loopback-only discovery.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 

@@ -5,7 +5,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
+
+pytestmark = pytest.mark.train
+
 
 WORKER = Path(__file__).with_name("ddp_worker.py")
 TORCHRUN = Path(sys.executable).with_name("torchrun")

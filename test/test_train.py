@@ -25,6 +25,8 @@ from neuroloc_ros.training.transforms import (
     rgb_to_hsv,
 )
 
+pytestmark = pytest.mark.train
+
 TINY = ["--backbone", "resnet18", "--feat-dim", "64", "--input-size", "32", "--batch-size", "8"]
 
 
