@@ -1,6 +1,6 @@
 """`neuroloc bag-eval BAG --model M`: evaluate an exported model on a ROS 2 bag, offline.
 
-The bag is streamed (images are decoded with `rosbag_io.rgb_of` and run through the model in
+The bag is streamed (images are decoded with `bags.rgb_of` and run through the model in
 batches of equal size, so memory does not grow with the bag); ground truth, which is small, is
 read first and matched on header stamps with the bag dataset's `match_poses`. Outputs, in --out:
 the report of `neuroloc eval` (`evaluation.report.write_report`) and `predictions/`, a new mcap
@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters.camera import PinholeCamera
-from neuroloc_ros import rosbag_io
+from neuroloc_ros import bags
 from neuroloc_ros.argtypes import non_negative_float, positive_float
 from neuroloc_ros.data.matching import match_poses
 from neuroloc_ros.errors import NeuroLocError
@@ -35,8 +35,8 @@ from neuroloc_ros.node.camera import CameraContract
 from neuroloc_ros.node.gating import GateSettings, gate_trajectory
 from neuroloc_ros.node.params import DEFAULT_INTRINSICS_TOLERANCE
 
-PREDICTION_TOPIC = "/neuroloc/pose"
-DEFAULT_GT_TOPIC = "/ground_truth/pose"
+PREDICTION_TOPIC = bags.POSE_TOPIC
+DEFAULT_GT_TOPIC = bags.GT_TOPIC
 PREDICTION_BAG = "predictions"
 GLOBAL_FRAME = "map"
 T = TypeVar("T")
@@ -56,18 +56,18 @@ class GroundTruth:
 
 def read_ground_truth(bag: Path, topic: str) -> GroundTruth:
     """Every pose on `topic` (PoseStamped, PoseWithCovarianceStamped, Odometry or TransformStamped)."""
-    rosbag_io.topic_type(bag, topic, rosbag_io.POSE_TYPES)
+    bags.topic_type(bag, topic, bags.POSE_TYPES)
     messages: list[tuple[int, object]] = []
     try:
-        for item in rosbag_io.iter_messages(bag, topic):
+        for item in bags.iter_messages(bag, topic):
             messages.append(item)
     except NeuroLocError:
         if not messages:
             raise  # a damaged bag keeps the poses before the damage; reading the images reports it
-    poses = [rosbag_io.pose_of(msg) for _, msg in messages]
+    poses = [bags.pose_of(msg) for _, msg in messages]
     return GroundTruth(
         topic=topic,
-        stamps_ns=np.array([rosbag_io.stamp_ns(msg) for _, msg in messages], dtype=np.int64),
+        stamps_ns=np.array([bags.stamp_ns(msg) for _, msg in messages], dtype=np.int64),
         positions=np.reshape([p for p, _ in poses], (-1, 3)),
         orientations=np.reshape([q for _, q in poses], (-1, 4)),
         messages=messages,
@@ -79,7 +79,7 @@ def resolve_ground_truth(bag: Path, topic: str | None) -> tuple[GroundTruth | No
 
     `topic` None means DEFAULT_GT_TOPIC if the bag has it; a topic given and absent is an error.
     """
-    topics = rosbag_io.bag_topics(bag)
+    topics = bags.bag_topics(bag)
     if topic is None and DEFAULT_GT_TOPIC not in topics:
         listing = ", ".join(sorted(topics)) or "none"
         return None, f"the bag has no {DEFAULT_GT_TOPIC} (topics: {listing}); pass --gt-topic"
@@ -121,9 +121,9 @@ class ImageStream:
         stamps: list[int] = []
         images: list[NDArray[np.uint8]] = []
         try:
-            for bag_time, msg in rosbag_io.iter_messages(self.bag, self.topic):
+            for bag_time, msg in bags.iter_messages(self.bag, self.topic):
                 try:
-                    rgb = rosbag_io.rgb_of(msg)
+                    rgb = bags.rgb_of(msg)
                 except NeuroLocError as exc:
                     raise NeuroLocError(
                         f"{self.bag}: {self.topic}: the model takes RGB images; {exc}"
@@ -134,7 +134,7 @@ class ImageStream:
                     yield Batch(times, stamps, np.stack(images))
                     times, stamps, images = [], [], []
                 times.append(bag_time)
-                stamps.append(rosbag_io.stamp_ns(msg))
+                stamps.append(bags.stamp_ns(msg))
                 images.append(rgb)
                 self.images += 1
         except NeuroLocError as exc:
@@ -230,9 +230,9 @@ class PredictionBag:
         self.path = path
         self._gt = gt.messages if gt is not None else []
         self._next_gt = 0
-        self._writer = rosbag_io.BagWriter(path, "mcap")
+        self._writer = bags.BagWriter(path, "mcap")
         self._writer.__enter__()
-        self._writer.add_topic(PREDICTION_TOPIC, rosbag_io.POSE_STAMPED)
+        self._writer.add_topic(PREDICTION_TOPIC, bags.POSE_STAMPED)
         if gt is not None and gt_type is not None:
             self._writer.add_topic(gt.topic, gt_type)
             self._gt_topic = gt.topic
@@ -246,7 +246,7 @@ class PredictionBag:
     def write(self, bag_time_ns: int, stamp_ns: int, position: Any, orientation_wxyz: Any) -> None:
         """One prediction, at the bag time of its image."""
         self._flush_gt(bag_time_ns)
-        msg = rosbag_io.pose_stamped_msg(position, orientation_wxyz, stamp_ns, GLOBAL_FRAME)
+        msg = bags.pose_stamped_msg(position, orientation_wxyz, stamp_ns, GLOBAL_FRAME)
         self._writer.write(PREDICTION_TOPIC, bag_time_ns, msg)
 
     def close(self) -> None:
@@ -365,16 +365,16 @@ def bag_eval(
     if batch_size < 1:
         raise NeuroLocError(f"--batch-size {batch_size} must be at least 1")
     bag = Path(bag)
-    image_type = rosbag_io.topic_type(bag, image_topic, rosbag_io.IMAGE_TYPES)
+    image_type = bags.topic_type(bag, image_topic, bags.IMAGE_TYPES)
     gt, skip_reason = resolve_ground_truth(bag, gt_topic)
     gate = gate or GateSettings()
     localizer = Localizer(model, device=device)
     localizer.set_online_memory(False)
     grid = localizer.grid
-    total = rosbag_io.message_counts(bag).get(image_topic) or None
+    total = bags.message_counts(bag).get(image_topic) or None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    writer = PredictionBag(out / PREDICTION_BAG, gt, rosbag_io.bag_topics(bag)[gt.topic] if gt else None)
+    writer = PredictionBag(out / PREDICTION_BAG, gt, bags.bag_topics(bag)[gt.topic] if gt else None)
     predictions = Predictions()
     uncertainty: dict[str, list[float]] = {}
     bar = tqdm(total=total, desc="bag-eval", unit="img", file=sys.stderr, disable=not progress)
@@ -455,11 +455,11 @@ class BagCamera:
 def bag_camera(bag: Path, image_topic: str, training: PinholeCamera | None) -> BagCamera:
     """The camera check of a bag's images for a model; a bad CameraInfo is an error naming it."""
     contract = CameraContract()
-    info = rosbag_io.first_camera_info(bag, image_topic)
+    info = bags.first_camera_info(bag, image_topic)
     if info is not None:
         problem = contract.update(np.asarray(info[0].k), info[0].width, info[0].height)
         if problem:
-            raise NeuroLocError(f"{bag}: {rosbag_io.camera_info_topic(image_topic)}: {problem}")
+            raise NeuroLocError(f"{bag}: {bags.camera_info_topic(image_topic)}: {problem}")
     return BagCamera(contract, training)
 
 
@@ -468,7 +468,7 @@ def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", type=Path, metavar="BAG", help="ROS 2 bag (mcap or sqlite3) folder")
     parser.add_argument("--model", type=Path, required=True, metavar="M", help="exported model (.pt)")
     parser.add_argument(
-        "--image-topic", default="/camera/image_raw", help="Image or CompressedImage topic (%(default)s)"
+        "--image-topic", default=bags.IMAGE_TOPIC, help="Image or CompressedImage topic (%(default)s)"
     )
     parser.add_argument(
         "--gt-topic",

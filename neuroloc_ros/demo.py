@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from neuroloc_ros import bags
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.resources import bundled
 
 DEMO_BAG = Path("bags") / "demo"
-IMAGE_TOPIC = "/camera/image_raw"
-GT_TOPIC = "/ground_truth/pose"
+IMAGE_TOPIC = bags.IMAGE_TOPIC
+GT_TOPIC = bags.GT_TOPIC
 
 
 def demo_bag_path() -> Path:

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from neuroloc_ros import rosbag_io
+from neuroloc_ros import bags
 from neuroloc_ros.bag_eval import (
     Predictions,
     add_bag_arguments,
@@ -40,7 +40,7 @@ from neuroloc_ros.bag_eval import (
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.node.gating import GateSettings
 
-POSE_TOPIC = "/neuroloc/pose"
+POSE_TOPIC = bags.POSE_TOPIC
 GRID_TOPIC = "/neuroloc/grid_cell"
 REJECTED_TOPIC = "/neuroloc/pose_rejected"
 NODE_EXECUTABLE = "neuroloc_node"
@@ -95,7 +95,7 @@ def node_command(
         "-p", f"image_qos:={'reliable' if lossless else 'sensor_data'}",
         "-p", "online_memory:=false",
         "-r", f"{input_name}:={image_topic}",
-        "-r", f"camera_info:={rosbag_io.camera_info_topic(image_topic)}",
+        "-r", f"camera_info:={bags.camera_info_topic(image_topic)}",
         *(a for name, value in gate._asdict().items() for a in ("-p", f"{name}:={float(value)}")),
     ]  # fmt: skip
 
@@ -122,7 +122,7 @@ class LiveClient:
         # The bag's first CameraInfo, sent with every image as a camera driver does.
         self.camera_info = camera_info
         self.camera_info_publisher = self.node.create_publisher(
-            CameraInfo, rosbag_io.camera_info_topic(image_topic), QoSProfile(depth=1)
+            CameraInfo, bags.camera_info_topic(image_topic), QoSProfile(depth=1)
         )
         self.poses = self.node.create_subscription(PoseStamped, POSE_TOPIC, self._on_pose, reliable)
         self.rejected = self.node.create_subscription(
@@ -227,13 +227,13 @@ class ImageSource:
     damage: str | None = None
 
     def __iter__(self) -> Iterator[tuple[int, int, bytes]]:
-        store = rosbag_io.typestore()
+        store = bags.typestore()
         count = 0
         try:
-            for bag_time, msgtype, raw in rosbag_io.iter_raw(self.bag, self.topic):
+            for bag_time, msgtype, raw in bags.iter_raw(self.bag, self.topic):
                 if self.max_frames is not None and count >= self.max_frames:
                     return
-                stamp = rosbag_io.stamp_ns(store.deserialize_cdr(raw, msgtype))
+                stamp = bags.stamp_ns(store.deserialize_cdr(raw, msgtype))
                 yield bag_time, stamp, raw
                 count += 1
         except NeuroLocError as exc:
@@ -360,8 +360,8 @@ def replay(
     if max_frames is not None and max_frames < 1:
         raise NeuroLocError(f"--max-frames {max_frames} must be at least 1")
     bag, out = Path(bag), Path(out)
-    image_type = rosbag_io.topic_type(bag, image_topic, rosbag_io.IMAGE_TYPES)
-    compressed = image_type == rosbag_io.COMPRESSED_IMAGE
+    image_type = bags.topic_type(bag, image_topic, bags.IMAGE_TYPES)
+    compressed = image_type == bags.COMPRESSED_IMAGE
     gt, skip_reason = resolve_ground_truth(bag, gt_topic)
     if next(iter(ImageSource(bag, image_topic, 1)), None) is None:
         raise NeuroLocError(f"{bag}: the image topic {image_topic} has no messages")
@@ -371,7 +371,7 @@ def replay(
         del checker
     else:
         metadata, _, grid = checked_metadata(model)
-    total = rosbag_io.message_counts(bag).get(image_topic) or None
+    total = bags.message_counts(bag).get(image_topic) or None
     if max_frames is not None and total is not None:
         total = min(total, max_frames)
     out.mkdir(parents=True, exist_ok=True)
@@ -385,7 +385,7 @@ def replay(
         if start_node:
             command = node_command(model, image_topic, compressed, lossless, gate)
             node = NodeProcess(command, env, out / "node.log")
-        info = rosbag_io.first_camera_info(bag, image_topic)
+        info = bags.first_camera_info(bag, image_topic)
         client = LiveClient(domain, image_topic, compressed, None if info is None else info[1])
         print(f"waiting for neuroloc_node (domain {domain}) to serve {image_topic} ...", file=sys.stderr)
         wait_connected(client, node, START_TIMEOUT_S)

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from neuroloc_ros import rosbag_io
+from neuroloc_ros import bags
 from neuroloc_ros.cli import main
 from neuroloc_ros.data import bag as bag_dataset
 from neuroloc_ros.inference import Localizer
@@ -43,25 +43,25 @@ def write_bag(
     """Images every 100 ms on IMAGE_TOPIC; ground truth on GT_TOPIC every 50 ms from one period
     before the first image, shifted by `gt_offset_ns`, without the samples numbered in `gt_gap`.
     Bag time = header stamp + 2 ms."""
-    image_type = rosbag_io.COMPRESSED_IMAGE if compressed else rosbag_io.IMAGE
-    with rosbag_io.BagWriter(path, storage) as bag:
+    image_type = bags.COMPRESSED_IMAGE if compressed else bags.IMAGE
+    with bags.BagWriter(path, storage) as bag:
         bag.add_topic(IMAGE_TOPIC, image_type)
         if gt:
-            bag.add_topic(GT_TOPIC, rosbag_io.POSE_STAMPED)
+            bag.add_topic(GT_TOPIC, bags.POSE_STAMPED)
         for k in range(-2, 2 * frames):
             stamp = T0 + k * PERIOD // 2
             if k >= 0 and k % 2 == 0:
                 rgb = frame_rgb(k // 2, *size)
                 msg = (
-                    rosbag_io.compressed_image_msg(rgb, stamp, "camera", "png")
+                    bags.compressed_image_msg(rgb, stamp, "camera", "png")
                     if compressed
-                    else rosbag_io.image_msg(rgb, stamp, "camera")
+                    else bags.image_msg(rgb, stamp, "camera")
                 )
                 bag.write(IMAGE_TOPIC, stamp + 2_000_000, msg)
             if gt and k not in gt_gap:
                 gt_stamp = stamp + gt_offset_ns
                 position, orientation = true_pose(gt_stamp)
-                pose = rosbag_io.pose_stamped_msg(position, orientation, gt_stamp, "map")
+                pose = bags.pose_stamped_msg(position, orientation, gt_stamp, "map")
                 bag.write(GT_TOPIC, gt_stamp + 2_000_000, pose)
     return path
 
@@ -101,7 +101,7 @@ def test_report_and_prediction_bag(tmp_path: Path, tiny_model: Path) -> None:
     # The predictions are the bare model's on the decoded images.
     localizer = Localizer(tiny_model)
     localizer.set_online_memory(False)
-    images = [rosbag_io.rgb_of(m) for _, m in rosbag_io.iter_messages(bag, IMAGE_TOPIC)]
+    images = [bags.rgb_of(m) for _, m in bags.iter_messages(bag, IMAGE_TOPIC)]
     bare = localizer.predict(np.stack(images))
     matched = [i for i in range(12) if i not in (5, 6)]
     pred = read_tum(out / "pred.tum")
@@ -109,16 +109,16 @@ def test_report_and_prediction_bag(tmp_path: Path, tiny_model: Path) -> None:
 
     # The prediction bag: every image's pose on /neuroloc/pose at its source stamp, plus the ground truth.
     pred_bag = out / "predictions"
-    assert rosbag_io.bag_topics(pred_bag) == {
-        "/neuroloc/pose": rosbag_io.POSE_STAMPED,
-        GT_TOPIC: rosbag_io.POSE_STAMPED,
+    assert bags.bag_topics(pred_bag) == {
+        "/neuroloc/pose": bags.POSE_STAMPED,
+        GT_TOPIC: bags.POSE_STAMPED,
     }
-    poses = [msg for _, msg in rosbag_io.iter_messages(pred_bag, "/neuroloc/pose")]
-    assert [rosbag_io.stamp_ns(m) for m in poses] == [T0 + i * PERIOD for i in range(12)]
+    poses = [msg for _, msg in bags.iter_messages(pred_bag, "/neuroloc/pose")]
+    assert [bags.stamp_ns(m) for m in poses] == [T0 + i * PERIOD for i in range(12)]
     assert {m.header.frame_id for m in poses} == {"map"}
-    positions = np.stack([rosbag_io.pose_of(m)[0] for m in poses])
+    positions = np.stack([bags.pose_of(m)[0] for m in poses])
     np.testing.assert_allclose(positions, bare.position, atol=1e-5)
-    assert len(list(rosbag_io.iter_messages(pred_bag, GT_TOPIC))) == 2 * 12 + 2 - 2
+    assert len(list(bags.iter_messages(pred_bag, GT_TOPIC))) == 2 * 12 + 2 - 2
 
 
 def test_missing_topics_list_the_bags_topics(
@@ -147,7 +147,7 @@ def test_bag_without_ground_truth_still_predicts(
     assert f"metrics skipped: the bag has no {GT_TOPIC} (topics: {IMAGE_TOPIC})" in capsys.readouterr().out
     assert len(read_tum(out / "pred.tum")) == 5
     assert not (out / "report.json").exists()
-    assert len(list(rosbag_io.iter_messages(out / "predictions", "/neuroloc/pose"))) == 5
+    assert len(list(bags.iter_messages(out / "predictions", "/neuroloc/pose"))) == 5
 
 
 def test_truncated_bag_reports_the_frames_before_the_cut(
@@ -176,11 +176,11 @@ def test_unservable_input_says_why(
     tmp_path: Path, tiny_model: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     depth = tmp_path / "depth"
-    types = rosbag_io.typestore().types
-    with rosbag_io.BagWriter(depth) as bag:
-        bag.add_topic(IMAGE_TOPIC, rosbag_io.IMAGE)
-        msg = rosbag_io.image_msg(frame_rgb(0), T0, "camera")
-        msg = types[rosbag_io.IMAGE](
+    types = bags.typestore().types
+    with bags.BagWriter(depth) as bag:
+        bag.add_topic(IMAGE_TOPIC, bags.IMAGE)
+        msg = bags.image_msg(frame_rgb(0), T0, "camera")
+        msg = types[bags.IMAGE](
             header=msg.header,
             height=4,
             width=4,

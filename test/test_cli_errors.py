@@ -34,7 +34,7 @@ def bad(tmp_path_factory: pytest.TempPathFactory, damaged_models: dict[str, Path
     """Named bad inputs (files, folders, bags); "tiny" and the damaged models from conftest too."""
     import torch
 
-    from neuroloc_ros import rosbag_io
+    from neuroloc_ros import bags
     from neuroloc_ros.export import METADATA_FILE, read_metadata
 
     folder = tmp_path_factory.mktemp("bad_inputs")
@@ -64,12 +64,12 @@ def bad(tmp_path_factory: pytest.TempPathFactory, damaged_models: dict[str, Path
     files["bag"] = folder / "two_images"
     files["no_images"] = folder / "no_images"
     for bag, frames in ((files["bag"], 2), (files["no_images"], 0)):
-        with rosbag_io.BagWriter(bag, "mcap") as writer:
-            writer.add_topic(IMAGE_TOPIC, rosbag_io.IMAGE)
+        with bags.BagWriter(bag, "mcap") as writer:
+            writer.add_topic(IMAGE_TOPIC, bags.IMAGE)
             for k in range(frames):
                 rgb = np.full((48, 64, 3), 40 * k, np.uint8)
                 stamp = 1_700_000_000_000_000_000 + k * 100_000_000
-                writer.write(IMAGE_TOPIC, stamp, rosbag_io.image_msg(rgb, stamp, "camera"))
+                writer.write(IMAGE_TOPIC, stamp, bags.image_msg(rgb, stamp, "camera"))
     return files
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from msg_adapters.pose import slerp
-from neuroloc_ros import rosbag_io
+from neuroloc_ros import bags
 from neuroloc_ros.cli import main
 from neuroloc_ros.data import open_dataset
 from neuroloc_ros.data.bag import match_poses
@@ -72,30 +72,28 @@ def frame_rgb(i: int) -> np.ndarray:
     return rgb
 
 
-def write_bag(path: Path, storage: str, gt_type: str = rosbag_io.POSE_STAMPED) -> None:
+def write_bag(path: Path, storage: str, gt_type: str = bags.POSE_STAMPED) -> None:
     """10 images at 10 Hz; ground truth at 20 Hz, sent out of order, missing around image 7, ending at 8."""
     K = np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
     start = 5_000_000_000
-    with rosbag_io.BagWriter(path, storage) as bag:
-        bag.add_topic("/camera/image_raw", rosbag_io.COMPRESSED_IMAGE)
-        bag.add_topic("/camera/camera_info", rosbag_io.CAMERA_INFO)
+    with bags.BagWriter(path, storage) as bag:
+        bag.add_topic("/camera/image_raw", bags.COMPRESSED_IMAGE)
+        bag.add_topic("/camera/camera_info", bags.CAMERA_INFO)
         bag.add_topic("/ground_truth/pose", gt_type)
         for i in range(10):
             stamp = start + i * 100 * MS
             bag.write(
                 "/camera/image_raw",
                 stamp + 3 * MS,
-                rosbag_io.compressed_image_msg(frame_rgb(i), stamp, "cam", "png"),
+                bags.compressed_image_msg(frame_rgb(i), stamp, "cam", "png"),
             )
-            bag.write(
-                "/camera/camera_info", stamp + 3 * MS, rosbag_io.camera_info_msg(K, 16, 12, stamp, "cam")
-            )
+            bag.write("/camera/camera_info", stamp + 3 * MS, bags.camera_info_msg(K, 16, 12, stamp, "cam"))
         gt = [k for k in range(17) if not 13 <= k <= 15]
         for k in reversed(gt):
             stamp = start + k * 50 * MS
-            msg = rosbag_io.pose_stamped_msg([k * 0.5, 1.0, 0.0], Q0, stamp, "map")
-            if gt_type == rosbag_io.TRANSFORM_STAMPED:
-                types = rosbag_io.typestore().types
+            msg = bags.pose_stamped_msg([k * 0.5, 1.0, 0.0], Q0, stamp, "map")
+            if gt_type == bags.TRANSFORM_STAMPED:
+                types = bags.typestore().types
                 transform = types["geometry_msgs/msg/Transform"](
                     translation=types["geometry_msgs/msg/Vector3"](x=k * 0.5, y=1.0, z=0.0),
                     rotation=msg.pose.orientation,
@@ -105,7 +103,7 @@ def write_bag(path: Path, storage: str, gt_type: str = rosbag_io.POSE_STAMPED) -
 
 
 @pytest.mark.parametrize(
-    ("storage", "gt_type"), [("mcap", rosbag_io.POSE_STAMPED), ("sqlite3", rosbag_io.TRANSFORM_STAMPED)]
+    ("storage", "gt_type"), [("mcap", bags.POSE_STAMPED), ("sqlite3", bags.TRANSFORM_STAMPED)]
 )
 def test_bag_dataset(tmp_path: Path, storage: str, gt_type: str) -> None:
     bag = tmp_path / "run1"

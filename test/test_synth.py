@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from msg_adapters.pose import matrix_to_quat, rotation_error_deg
-from neuroloc_ros import rosbag_io
+from neuroloc_ros import bags
 from neuroloc_ros.cli import main
 from neuroloc_ros.data import open_dataset
 from neuroloc_ros.synth.bag import START_NS
@@ -129,23 +129,23 @@ def test_bag_holds_images_camera_info_and_ground_truth_at_fixed_rate(
     meta = json.loads((out / "synth.json").read_text())
     assert sorted(meta["bags"]) == ["bags/seq-01", "bags/seq-03"]
     bag = out / "bags" / "seq-03"
-    image_type = rosbag_io.COMPRESSED_IMAGE if image == "compressed" else rosbag_io.IMAGE
-    assert rosbag_io.bag_topics(bag) == {
+    image_type = bags.COMPRESSED_IMAGE if image == "compressed" else bags.IMAGE
+    assert bags.bag_topics(bag) == {
         "/camera/image_raw": image_type,
-        "/camera/camera_info": rosbag_io.CAMERA_INFO,
-        "/ground_truth/pose": rosbag_io.POSE_STAMPED,
+        "/camera/camera_info": bags.CAMERA_INFO,
+        "/ground_truth/pose": bags.POSE_STAMPED,
     }
     expected_stamps = [START_NS + i * 50_000_000 for i in range(5)]
-    images = list(rosbag_io.iter_messages(bag, "/camera/image_raw"))
-    infos = list(rosbag_io.iter_messages(bag, "/camera/camera_info"))
-    poses = list(rosbag_io.iter_messages(bag, "/ground_truth/pose"))
+    images = list(bags.iter_messages(bag, "/camera/image_raw"))
+    infos = list(bags.iter_messages(bag, "/camera/camera_info"))
+    poses = list(bags.iter_messages(bag, "/ground_truth/pose"))
     for messages in (images, infos, poses):
         assert [t for t, _ in messages] == expected_stamps
-        assert [rosbag_io.stamp_ns(m) for _, m in messages] == expected_stamps
+        assert [bags.stamp_ns(m) for _, m in messages] == expected_stamps
     for i, ((_, img), (_, info), (_, pose)) in enumerate(zip(images, infos, poses, strict=True)):
         stem = out / "seq-03" / f"frame-{i:06d}"
         png = read_rgb(Path(f"{stem}.color.png"))
-        rgb = rosbag_io.rgb_of(img)
+        rgb = bags.rgb_of(img)
         if image == "raw":
             np.testing.assert_array_equal(rgb, png)
         else:
@@ -155,7 +155,7 @@ def test_bag_holds_images_camera_info_and_ground_truth_at_fixed_rate(
         assert (info.width, info.height) == (64, 48)
         assert pose.header.frame_id == "map"
         matrix = np.loadtxt(f"{stem}.pose.txt")
-        position, orientation = rosbag_io.pose_of(pose)
+        position, orientation = bags.pose_of(pose)
         np.testing.assert_allclose(position, matrix[:3, 3], atol=1e-8)
         assert rotation_error_deg(orientation, matrix_to_quat(matrix[:3, :3])) < 1e-4
 

@@ -20,24 +20,26 @@ from typing import Any
 
 import numpy as np
 
+from neuroloc_ros import bags
+
 GOAL_RATIO = 0.9
 
 
 def generated_bag(path: Path, frames: int) -> Path:
     """A bag of textured 640x480 JPEG images at 10 Hz with a ground-truth pose per image."""
-    from neuroloc_ros import rosbag_io
+    from neuroloc_ros import bags
 
     rng = np.random.default_rng(0)
     base = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
-    with rosbag_io.BagWriter(path) as bag:
-        bag.add_topic("/camera/image_raw", rosbag_io.COMPRESSED_IMAGE)
-        bag.add_topic("/ground_truth/pose", rosbag_io.POSE_STAMPED)
+    with bags.BagWriter(path) as bag:
+        bag.add_topic(bags.IMAGE_TOPIC, bags.COMPRESSED_IMAGE)
+        bag.add_topic(bags.GT_TOPIC, bags.POSE_STAMPED)
         for i in range(frames):
             stamp = 1_700_000_000_000_000_000 + i * 100_000_000
             rgb = np.roll(base, i, axis=1).repeat(8, axis=0).repeat(8, axis=1)
-            bag.write("/camera/image_raw", stamp, rosbag_io.compressed_image_msg(rgb, stamp, "camera"))
-            pose = rosbag_io.pose_stamped_msg([0.1 * i, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], stamp, "map")
-            bag.write("/ground_truth/pose", stamp, pose)
+            bag.write(bags.IMAGE_TOPIC, stamp, bags.compressed_image_msg(rgb, stamp, "camera"))
+            pose = bags.pose_stamped_msg([0.1 * i, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], stamp, "map")
+            bag.write(bags.GT_TOPIC, stamp, pose)
     return path
 
 
@@ -57,10 +59,10 @@ def bare_seconds(model: Path, images: np.ndarray, batch_size: int) -> float:
 
 def measure(bag: Path, model: Path, image_topic: str, batch_size: int, rounds: int) -> dict[str, Any]:
     """Best frames/s of each side over alternating rounds, and their ratio."""
-    from neuroloc_ros import rosbag_io
+    from neuroloc_ros import bags
     from neuroloc_ros.bag_eval import bag_eval
 
-    images = np.stack([rosbag_io.rgb_of(m) for _, m in rosbag_io.iter_messages(bag, image_topic)])
+    images = np.stack([bags.rgb_of(m) for _, m in bags.iter_messages(bag, image_topic)])
     bare, ours = [], []
     with tempfile.TemporaryDirectory(prefix="neuroloc_bench_bag_") as tmp:
         for r in range(rounds):
@@ -127,7 +129,7 @@ def register(benches: argparse._SubParsersAction) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--bag", type=Path, help="a bag to use instead of the generated one")
     parser.add_argument("--model", type=Path, help="an exported model instead of the untrained one")
-    parser.add_argument("--image-topic", default="/camera/image_raw", help="%(default)s")
+    parser.add_argument("--image-topic", default=bags.IMAGE_TOPIC, help="%(default)s")
     parser.add_argument("--frames", type=int, default=160, help="frames of the generated bag (%(default)s)")
     parser.add_argument("--batch-size", type=int, default=16, help="%(default)s")
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per side (%(default)s)")

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from neuroloc_ros import bags
 from neuroloc_ros.errors import NeuroLocError
 
 LATENCY_HZ = 5.0
@@ -125,7 +126,7 @@ class PoseMonitor:
         self.arrivals: list[tuple[float, float]] = []  # (monotonic arrival, latency s)
         self.node.create_subscription(
             PoseStamped,
-            "/neuroloc/pose",
+            bags.POSE_TOPIC,
             self._on_pose,
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
         )

@@ -7,6 +7,7 @@ import argparse
 import importlib
 from pathlib import Path
 
+from neuroloc_ros import bags
 from neuroloc_ros.argtypes import positive_float
 from neuroloc_ros.data.base import Frame, PoseDataset
 from neuroloc_ros.errors import NeuroLocError
@@ -63,11 +64,11 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
         "the whole bag in both splits)",
     )
     group.add_argument(
-        "--image-topic", default="/camera/image_raw", help="bag: Image or CompressedImage topic (%(default)s)"
+        "--image-topic", default=bags.IMAGE_TOPIC, help="bag: Image or CompressedImage topic (%(default)s)"
     )
     group.add_argument(
         "--gt-topic",
-        default="/ground_truth/pose",
+        default=bags.GT_TOPIC,
         help="bag: PoseStamped, PoseWithCovarianceStamped, Odometry or TransformStamped topic (%(default)s)",
     )
     group.add_argument(

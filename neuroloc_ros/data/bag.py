@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from neuroloc_ros import rosbag_io
+from neuroloc_ros import bags
 from neuroloc_ros.data.base import Frame, PoseDataset, make_frame
 from neuroloc_ros.data.matching import PoseMatch, match_poses
 from neuroloc_ros.errors import NeuroLocError
@@ -22,7 +22,7 @@ __all__ = ["BagDataset", "PoseMatch", "load", "match_poses"]
 
 
 def _camera_matrix(bag: Path, image_topic: str) -> NDArray[np.float64] | None:
-    info = rosbag_io.first_camera_info(bag, image_topic)
+    info = bags.first_camera_info(bag, image_topic)
     return None if info is None else np.asarray(info[0].k, dtype=np.float64).reshape(3, 3)
 
 
@@ -34,11 +34,11 @@ class BagDataset(PoseDataset):
         frame = self.frames[i]
         image_topic = str(self.info["image_topic"])
         start = int(frame.bag_time_ns)
-        messages = rosbag_io.iter_messages(frame.image, image_topic, start, start + 1)
+        messages = bags.iter_messages(frame.image, image_topic, start, start + 1)
         for n, (_, msg) in enumerate(messages):
             if n == frame.bag_index:
                 messages.close()
-                return rosbag_io.rgb_of(msg)
+                return bags.rgb_of(msg)
         raise NeuroLocError(f"{frame.image}: no {image_topic} message at bag time {start} ns")
 
 
@@ -46,28 +46,28 @@ def load(
     root: Path,
     split: str,
     *,
-    image_topic: str = "/camera/image_raw",
-    gt_topic: str = "/ground_truth/pose",
+    image_topic: str = bags.IMAGE_TOPIC,
+    gt_topic: str = bags.GT_TOPIC,
     max_gap_ms: float = 50.0,
     holdout: int = 0,
 ) -> BagDataset:
     """Frames of a bag; with `holdout` N > 0 every Nth matched frame is the test split."""
-    rosbag_io.topic_type(root, image_topic, rosbag_io.IMAGE_TYPES)
-    rosbag_io.topic_type(root, gt_topic, rosbag_io.POSE_TYPES)
+    bags.topic_type(root, image_topic, bags.IMAGE_TYPES)
+    bags.topic_type(root, gt_topic, bags.POSE_TYPES)
     if holdout < 0 or holdout == 1:
         raise NeuroLocError(f"--holdout {holdout}: use 0 (whole bag) or N >= 2")
     gt_stamps, gt_positions, gt_orientations = [], [], []
-    for _, msg in rosbag_io.iter_messages(root, gt_topic):
-        position, orientation = rosbag_io.pose_of(msg)
-        gt_stamps.append(rosbag_io.stamp_ns(msg))
+    for _, msg in bags.iter_messages(root, gt_topic):
+        position, orientation = bags.pose_of(msg)
+        gt_stamps.append(bags.stamp_ns(msg))
         gt_positions.append(position)
         gt_orientations.append(orientation)
     image_stamps, references = [], []
     previous_time, index = None, 0
-    for bag_time, msg in rosbag_io.iter_messages(root, image_topic):
+    for bag_time, msg in bags.iter_messages(root, image_topic):
         index = index + 1 if bag_time == previous_time else 0
         previous_time = bag_time
-        image_stamps.append(rosbag_io.stamp_ns(msg))
+        image_stamps.append(bags.stamp_ns(msg))
         references.append((bag_time, index))
     match = match_poses(
         image_stamps,

@@ -11,18 +11,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters.pose import matrix_to_quat
-from neuroloc_ros import rosbag_io
+from neuroloc_ros import bags
 
-IMAGE_TOPIC = "/camera/image_raw"
+IMAGE_TOPIC = bags.IMAGE_TOPIC
 CAMERA_INFO_TOPIC = "/camera/camera_info"
-POSE_TOPIC = "/ground_truth/pose"
+POSE_TOPIC = bags.GT_TOPIC
 CAMERA_FRAME = "camera_optical_frame"
 MAP_FRAME = "map"
 START_NS = 1_700_000_000 * 1_000_000_000  # a fixed epoch, not the wall clock
 
 
 def _image_type(image: str) -> str:
-    return rosbag_io.COMPRESSED_IMAGE if image == "compressed" else rosbag_io.IMAGE
+    return bags.COMPRESSED_IMAGE if image == "compressed" else bags.IMAGE
 
 
 class SequenceBag:
@@ -38,7 +38,7 @@ class SequenceBag:
         image: str = "compressed",
         image_topic: str = IMAGE_TOPIC,
     ) -> None:
-        self._writer = rosbag_io.BagWriter(path, storage=storage)
+        self._writer = bags.BagWriter(path, storage=storage)
         self._K = np.asarray(K, dtype=np.float64)
         self._period_ns = round(1e9 / fps)
         self._image = image
@@ -47,8 +47,8 @@ class SequenceBag:
     def __enter__(self) -> "SequenceBag":
         self._writer.__enter__()
         self._writer.add_topic(self._image_topic, _image_type(self._image))
-        self._writer.add_topic(CAMERA_INFO_TOPIC, rosbag_io.CAMERA_INFO)
-        self._writer.add_topic(POSE_TOPIC, rosbag_io.POSE_STAMPED)
+        self._writer.add_topic(CAMERA_INFO_TOPIC, bags.CAMERA_INFO)
+        self._writer.add_topic(POSE_TOPIC, bags.POSE_STAMPED)
         return self
 
     def __exit__(
@@ -64,12 +64,12 @@ class SequenceBag:
         """Write frame `index`: image, camera_info and ground truth, all with the same stamp."""
         stamp = self.stamp_ns(index)
         if self._image == "compressed":
-            image = rosbag_io.compressed_image_msg(rgb, stamp, CAMERA_FRAME, fmt="jpeg")
+            image = bags.compressed_image_msg(rgb, stamp, CAMERA_FRAME, fmt="jpeg")
         else:
-            image = rosbag_io.image_msg(rgb, stamp, CAMERA_FRAME, encoding="rgb8")
+            image = bags.image_msg(rgb, stamp, CAMERA_FRAME, encoding="rgb8")
         height, width = rgb.shape[:2]
-        info = rosbag_io.camera_info_msg(self._K, width, height, stamp, CAMERA_FRAME)
-        pose = rosbag_io.pose_stamped_msg(position, matrix_to_quat(rotation), stamp, MAP_FRAME)
+        info = bags.camera_info_msg(self._K, width, height, stamp, CAMERA_FRAME)
+        pose = bags.pose_stamped_msg(position, matrix_to_quat(rotation), stamp, MAP_FRAME)
         self._writer.write(self._image_topic, stamp, image)
         self._writer.write(CAMERA_INFO_TOPIC, stamp, info)
         self._writer.write(POSE_TOPIC, stamp, pose)
@@ -81,8 +81,8 @@ def bag_description(image: str, image_topic: str, storage: str) -> dict:
         "storage": storage,
         "topics": {
             image_topic: _image_type(image),
-            CAMERA_INFO_TOPIC: rosbag_io.CAMERA_INFO,
-            POSE_TOPIC: rosbag_io.POSE_STAMPED,
+            CAMERA_INFO_TOPIC: bags.CAMERA_INFO,
+            POSE_TOPIC: bags.POSE_STAMPED,
         },
         "frame_ids": {"camera": CAMERA_FRAME, "ground_truth": MAP_FRAME},
         "stamps": "header stamp = bag time = 1700000000 s + index / fps",

@@ -4,6 +4,7 @@ import argparse
 import re
 from pathlib import Path
 
+from neuroloc_ros import bags
 from neuroloc_ros.errors import NeuroLocError
 
 _SIZE = re.compile(r"(\d+)[xX](\d+)")
@@ -61,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="compressed",
         help="sensor_msgs/CompressedImage (JPEG) or sensor_msgs/Image rgb8 (%(default)s)",
     )
-    bag.add_argument("--bag-image-topic", default="/camera/image_raw", help="%(default)s")
+    bag.add_argument("--bag-image-topic", default=bags.IMAGE_TOPIC, help="%(default)s")
     parser.set_defaults(func=run)
 
 

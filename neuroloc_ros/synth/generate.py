@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from neuroloc_ros import bags
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.synth.render import Renderer, default_intrinsics
 from neuroloc_ros.synth.scene import Lighting, Scene, SceneOptions, build_scene, sequence_lighting
@@ -30,7 +31,7 @@ class BagOptions:
     sequences: tuple[int, ...]
     storage: str = "mcap"
     image: str = "compressed"
-    image_topic: str = "/camera/image_raw"
+    image_topic: str = bags.IMAGE_TOPIC
 
 
 @dataclass(frozen=True)

@@ -1,11 +1,11 @@
-"""rosbag_io: writing and reading real bags (mcap and sqlite3) and its one-line errors."""
+"""neuroloc_ros.bags: writing and reading real bags (mcap and sqlite3) and its one-line errors."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from neuroloc_ros import rosbag_io
+from neuroloc_ros import bags
 from neuroloc_ros.errors import NeuroLocError
 
 RGB = (np.arange(6 * 8 * 3) * 7 % 256).astype(np.uint8).reshape(6, 8, 3)
@@ -13,42 +13,42 @@ K = np.array([[50.0, 0.0, 4.0], [0.0, 51.0, 3.0], [0.0, 0.0, 1.0]])
 
 
 def write_sample(path: Path, storage: str) -> None:
-    with rosbag_io.BagWriter(path, storage) as bag:
-        bag.add_topic("/cam/image_raw", rosbag_io.IMAGE)
-        bag.add_topic("/cam/compressed", rosbag_io.COMPRESSED_IMAGE)
-        bag.add_topic("/cam/camera_info", rosbag_io.CAMERA_INFO)
-        bag.add_topic("/gt", rosbag_io.POSE_STAMPED)
+    with bags.BagWriter(path, storage) as bag:
+        bag.add_topic("/cam/image_raw", bags.IMAGE)
+        bag.add_topic("/cam/compressed", bags.COMPRESSED_IMAGE)
+        bag.add_topic("/cam/camera_info", bags.CAMERA_INFO)
+        bag.add_topic("/gt", bags.POSE_STAMPED)
         for i in range(3):
             stamp = 1_700_000_000_000_000_000 + i * 100_000_000
-            bag.write("/cam/image_raw", stamp + 5, rosbag_io.image_msg(RGB + i, stamp, "cam"))
-            bag.write("/cam/compressed", stamp + 6, rosbag_io.compressed_image_msg(RGB, stamp, "cam", "png"))
-            bag.write("/cam/camera_info", stamp + 7, rosbag_io.camera_info_msg(K, 8, 6, stamp, "cam"))
+            bag.write("/cam/image_raw", stamp + 5, bags.image_msg(RGB + i, stamp, "cam"))
+            bag.write("/cam/compressed", stamp + 6, bags.compressed_image_msg(RGB, stamp, "cam", "png"))
+            bag.write("/cam/camera_info", stamp + 7, bags.camera_info_msg(K, 8, 6, stamp, "cam"))
             q = np.array([np.cos(0.1 * i), 0.0, 0.0, np.sin(0.1 * i)])
-            bag.write("/gt", stamp + 8, rosbag_io.pose_stamped_msg([i, 2.0, 3.0], q, stamp, "map"))
+            bag.write("/gt", stamp + 8, bags.pose_stamped_msg([i, 2.0, 3.0], q, stamp, "map"))
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_round_trip(tmp_path: Path, storage: str) -> None:
     bag = tmp_path / "bag"
     write_sample(bag, storage)
-    assert rosbag_io.bag_topics(bag) == {
-        "/cam/image_raw": rosbag_io.IMAGE,
-        "/cam/compressed": rosbag_io.COMPRESSED_IMAGE,
-        "/cam/camera_info": rosbag_io.CAMERA_INFO,
-        "/gt": rosbag_io.POSE_STAMPED,
+    assert bags.bag_topics(bag) == {
+        "/cam/image_raw": bags.IMAGE,
+        "/cam/compressed": bags.COMPRESSED_IMAGE,
+        "/cam/camera_info": bags.CAMERA_INFO,
+        "/gt": bags.POSE_STAMPED,
     }
-    assert rosbag_io.message_counts(bag) == dict.fromkeys(rosbag_io.bag_topics(bag), 3)
-    images = list(rosbag_io.iter_messages(bag, "/cam/image_raw"))
+    assert bags.message_counts(bag) == dict.fromkeys(bags.bag_topics(bag), 3)
+    images = list(bags.iter_messages(bag, "/cam/image_raw"))
     assert [t for t, _ in images] == [1_700_000_000_000_000_005 + i * 100_000_000 for i in range(3)]
     for i, (_, msg) in enumerate(images):
-        assert rosbag_io.stamp_ns(msg) == 1_700_000_000_000_000_000 + i * 100_000_000
-        np.testing.assert_array_equal(rosbag_io.rgb_of(msg), RGB + i)
-    for _, msg in rosbag_io.iter_messages(bag, "/cam/compressed"):
-        np.testing.assert_array_equal(rosbag_io.rgb_of(msg), RGB)
-    _, info = next(rosbag_io.iter_messages(bag, "/cam/camera_info"))
+        assert bags.stamp_ns(msg) == 1_700_000_000_000_000_000 + i * 100_000_000
+        np.testing.assert_array_equal(bags.rgb_of(msg), RGB + i)
+    for _, msg in bags.iter_messages(bag, "/cam/compressed"):
+        np.testing.assert_array_equal(bags.rgb_of(msg), RGB)
+    _, info = next(bags.iter_messages(bag, "/cam/camera_info"))
     np.testing.assert_array_equal(np.reshape(info.k, (3, 3)), K)
     assert (info.width, info.height) == (8, 6)
-    poses = [rosbag_io.pose_of(msg) for _, msg in rosbag_io.iter_messages(bag, "/gt")]
+    poses = [bags.pose_of(msg) for _, msg in bags.iter_messages(bag, "/gt")]
     np.testing.assert_allclose(poses[2][0], [2.0, 2.0, 3.0])
     np.testing.assert_allclose(poses[2][1], [np.cos(0.2), 0.0, 0.0, np.sin(0.2)])
 
@@ -56,16 +56,16 @@ def test_round_trip(tmp_path: Path, storage: str) -> None:
 def test_iter_raw_replays_cdr_and_bounds_time(tmp_path: Path) -> None:
     bag = tmp_path / "bag"
     write_sample(bag, "mcap")
-    raw = list(rosbag_io.iter_raw(bag, "/gt"))
-    assert [m for _, m, _ in raw] == [rosbag_io.POSE_STAMPED] * 3
-    msg = rosbag_io.typestore().deserialize_cdr(raw[1][2], raw[1][1])
-    assert rosbag_io.stamp_ns(msg) == 1_700_000_000_100_000_000
+    raw = list(bags.iter_raw(bag, "/gt"))
+    assert [m for _, m, _ in raw] == [bags.POSE_STAMPED] * 3
+    msg = bags.typestore().deserialize_cdr(raw[1][2], raw[1][1])
+    assert bags.stamp_ns(msg) == 1_700_000_000_100_000_000
     start = raw[1][0]
-    assert [t for t, _, _ in rosbag_io.iter_raw(bag, "/gt", start, start + 1)] == [start]
+    assert [t for t, _, _ in bags.iter_raw(bag, "/gt", start, start + 1)] == [start]
 
 
 def test_pose_of_every_ground_truth_type(tmp_path: Path) -> None:
-    types = rosbag_io.typestore().types
+    types = bags.typestore().types
     header = types["std_msgs/msg/Header"](
         stamp=types["builtin_interfaces/msg/Time"](sec=4, nanosec=5), frame_id="map"
     )
@@ -85,51 +85,51 @@ def test_pose_of_every_ground_truth_type(tmp_path: Path) -> None:
         translation=types["geometry_msgs/msg/Vector3"](x=1.0, y=-2.0, z=0.5), rotation=quat
     )
     messages = {
-        rosbag_io.POSE_WITH_COVARIANCE_STAMPED: types[rosbag_io.POSE_WITH_COVARIANCE_STAMPED](
+        bags.POSE_WITH_COVARIANCE_STAMPED: types[bags.POSE_WITH_COVARIANCE_STAMPED](
             header=header, pose=covariance
         ),
-        rosbag_io.ODOMETRY: types[rosbag_io.ODOMETRY](
+        bags.ODOMETRY: types[bags.ODOMETRY](
             header=header, child_frame_id="base", pose=covariance, twist=twist
         ),
-        rosbag_io.TRANSFORM_STAMPED: types[rosbag_io.TRANSFORM_STAMPED](
+        bags.TRANSFORM_STAMPED: types[bags.TRANSFORM_STAMPED](
             header=header, child_frame_id="cam", transform=transform
         ),
     }
-    with rosbag_io.BagWriter(tmp_path / "gt") as writer:
+    with bags.BagWriter(tmp_path / "gt") as writer:
         for msgtype, msg in messages.items():
             writer.add_topic(f"/{msgtype.split('/')[-1]}", msgtype)
             writer.write(f"/{msgtype.split('/')[-1]}", 10, msg)
     bag = tmp_path / "gt"
     for msgtype in messages:
-        ((_, msg),) = rosbag_io.iter_messages(bag, f"/{msgtype.split('/')[-1]}")
-        position, orientation = rosbag_io.pose_of(msg)
+        ((_, msg),) = bags.iter_messages(bag, f"/{msgtype.split('/')[-1]}")
+        position, orientation = bags.pose_of(msg)
         np.testing.assert_allclose(position, [1.0, -2.0, 0.5])
         np.testing.assert_allclose(orientation, [0.8, 0.0, -0.6, 0.0])
-        assert rosbag_io.stamp_ns(msg) == 4_000_000_005
+        assert bags.stamp_ns(msg) == 4_000_000_005
 
 
 def test_missing_bag(tmp_path: Path) -> None:
     with pytest.raises(NeuroLocError, match=r"nothing\.mcap: bag not found"):
-        rosbag_io.bag_topics(tmp_path / "nothing.mcap")
+        bags.bag_topics(tmp_path / "nothing.mcap")
 
 
 def test_corrupt_and_truncated_bags(tmp_path: Path) -> None:
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"not a bag at all" * 100)
     with pytest.raises(NeuroLocError, match=r"garbage\.mcap: not a readable ROS 2 bag") as caught:
-        rosbag_io.bag_topics(garbage)
+        bags.bag_topics(garbage)
     assert "\n" not in str(caught.value)
     write_sample(tmp_path / "bag", "mcap")
     whole = (tmp_path / "bag" / "bag.mcap").read_bytes()
     truncated = tmp_path / "truncated.mcap"
     truncated.write_bytes(whole[: len(whole) * 2 // 3])
     with pytest.raises(NeuroLocError, match=r"truncated\.mcap: ") as caught:
-        list(rosbag_io.iter_messages(truncated, "/cam/image_raw"))
+        list(bags.iter_messages(truncated, "/cam/image_raw"))
     assert "\n" not in str(caught.value)
     db = tmp_path / "broken.db3"
     db.write_bytes(b"SQLite format 3\x00" + b"\xff" * 2000)
     with pytest.raises(NeuroLocError, match=r"broken\.db3: "):
-        rosbag_io.bag_topics(db)
+        bags.bag_topics(db)
 
 
 def test_missing_topic_lists_the_topics(tmp_path: Path) -> None:
@@ -137,27 +137,27 @@ def test_missing_topic_lists_the_topics(tmp_path: Path) -> None:
     with pytest.raises(
         NeuroLocError, match="no topic /camera/image_raw; the bag has: /cam/camera_info"
     ) as caught:
-        list(rosbag_io.iter_messages(tmp_path / "bag", "/camera/image_raw"))
+        list(bags.iter_messages(tmp_path / "bag", "/camera/image_raw"))
     assert "/gt" in str(caught.value)
     with pytest.raises(
         NeuroLocError, match=r"no topic /x; the bag has: .*/gt \(geometry_msgs/msg/PoseStamped\)"
     ):
-        rosbag_io.topic_type(tmp_path / "bag", "/x", rosbag_io.POSE_TYPES)
+        bags.topic_type(tmp_path / "bag", "/x", bags.POSE_TYPES)
 
 
 def test_wrong_message_type(tmp_path: Path) -> None:
     write_sample(tmp_path / "bag", "mcap")
     with pytest.raises(NeuroLocError, match="topic /cam/image_raw is sensor_msgs/msg/Image, expected one of"):
-        rosbag_io.topic_type(tmp_path / "bag", "/cam/image_raw", rosbag_io.POSE_TYPES)
-    ((_, image),) = list(rosbag_io.iter_messages(tmp_path / "bag", "/cam/image_raw"))[:1]
+        bags.topic_type(tmp_path / "bag", "/cam/image_raw", bags.POSE_TYPES)
+    ((_, image),) = list(bags.iter_messages(tmp_path / "bag", "/cam/image_raw"))[:1]
     with pytest.raises(NeuroLocError, match="sensor_msgs/msg/Image message is not a pose"):
-        rosbag_io.pose_of(image)
-    ((_, pose),) = list(rosbag_io.iter_messages(tmp_path / "bag", "/gt"))[:1]
+        bags.pose_of(image)
+    ((_, pose),) = list(bags.iter_messages(tmp_path / "bag", "/gt"))[:1]
     with pytest.raises(NeuroLocError, match="PoseStamped message is not an image"):
-        rosbag_io.rgb_of(pose)
+        bags.rgb_of(pose)
 
 
 def test_writer_refuses_an_existing_bag(tmp_path: Path) -> None:
     write_sample(tmp_path / "bag", "mcap")
-    with pytest.raises(NeuroLocError, match="cannot create bag"), rosbag_io.BagWriter(tmp_path / "bag"):
+    with pytest.raises(NeuroLocError, match="cannot create bag"), bags.BagWriter(tmp_path / "bag"):
         pass
