@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -39,15 +37,14 @@ from neuroloc_ros.bag_eval import (
 )
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.node.gating import GateSettings
+from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 
 POSE_TOPIC = bags.POSE_TOPIC
 GRID_TOPIC = "/neuroloc/grid_cell"
 REJECTED_TOPIC = "/neuroloc/pose_rejected"
-NODE_EXECUTABLE = "neuroloc_node"
 START_TIMEOUT_S = 120.0
 LOSSLESS_TIMEOUT_S = 30.0
 DRAIN_S = 2.0
-STOP_TIMEOUT_S = 20.0
 
 
 @dataclass
@@ -72,48 +69,32 @@ class Received:
     cond: threading.Condition = field(default_factory=threading.Condition)
 
 
-def isolated_environment(start_node: bool) -> dict[str, str]:
-    """The environment for this process's ROS and the node: own domain, loopback, unless set."""
-    env = dict(os.environ)
-    if start_node:
-        env.setdefault("ROS_DOMAIN_ID", str(10 + os.getpid() % 90))
-        env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    return env
-
-
-def node_command(
+def replay_node_command(
     model: Path, image_topic: str, compressed: bool, lossless: bool, gate: GateSettings
 ) -> list[str]:
     """neuroloc_node's command line: the model, transport and QoS the bag needs, frozen memory, the gate."""
-    executable = Path(sys.executable).with_name(NODE_EXECUTABLE)
     input_name = "image/compressed" if compressed else "image"
-    return [
-        str(executable),
-        "--ros-args",
-        "-p", f"model_path:={Path(model).resolve()}",
-        "-p", f"input_transport:={'compressed' if compressed else 'raw'}",
-        "-p", f"image_qos:={'reliable' if lossless else 'sensor_data'}",
-        "-p", "online_memory:=false",
-        "-r", f"{input_name}:={image_topic}",
-        "-r", f"camera_info:={bags.camera_info_topic(image_topic)}",
-        *(a for name, value in gate._asdict().items() for a in ("-p", f"{name}:={float(value)}")),
-    ]  # fmt: skip
+    params: dict[str, object] = {
+        "model_path": Path(model).resolve(),
+        "input_transport": "compressed" if compressed else "raw",
+        "image_qos": "reliable" if lossless else "sensor_data",
+        "online_memory": False,
+        **{name: float(value) for name, value in gate._asdict().items()},
+    }
+    remaps = {input_name: image_topic, "camera_info": bags.camera_info_topic(image_topic)}
+    return node_command(params, remaps)
 
 
-class LiveClient:
+class LiveClient(RosClient):
     """The replaying side in ROS: the image publisher and the pose / grid-cell subscriptions."""
 
     def __init__(self, domain_id: int, image_topic: str, compressed: bool, camera_info: bytes | None) -> None:
-        import rclpy
         from geometry_msgs.msg import PoseStamped
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CameraInfo, CompressedImage, Image
         from visualization_msgs.msg import Marker
 
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node("neuroloc_replay", context=self.context)
+        super().__init__("neuroloc_replay", domain_id)
         self.received = Received()
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.publisher = self.node.create_publisher(
@@ -129,10 +110,6 @@ class LiveClient:
             PoseStamped, REJECTED_TOPIC, lambda msg: self._on_pose(msg, rejected=True), reliable
         )
         self.cells = self.node.create_subscription(Marker, GRID_TOPIC, self._on_cell, reliable)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, name="replay-ros", daemon=True)
-        self.thread.start()
 
     @staticmethod
     def _stamp(msg: Any) -> int:
@@ -160,47 +137,6 @@ class LiveClient:
         """Block until the pose of `stamp_ns` arrived (True) or `timeout` s passed."""
         with self.received.cond:
             return self.received.cond.wait_for(lambda: stamp_ns in self.received.poses, timeout)
-
-    def close(self) -> None:
-        """Stop spinning and shut this process's ROS context down."""
-        import rclpy
-
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
-class NodeProcess:
-    """neuroloc_node in a child process, its output in a log file."""
-
-    def __init__(self, command: list[str], env: dict[str, str], log: Path) -> None:
-        self.log_path = log
-        self._log = log.open("w")
-        try:
-            self.proc = subprocess.Popen(command, env=env, stdout=self._log, stderr=subprocess.STDOUT)
-        except OSError as exc:
-            self._log.close()
-            raise NeuroLocError(f"{command[0]}: cannot start the node ({exc.strerror})") from None
-
-    def check_alive(self) -> None:
-        """NeuroLocError with the node's last output line if it exited."""
-        if self.proc.poll() is not None:
-            self.stop()
-            lines = [line for line in self.log_path.read_text().splitlines() if line.strip()]
-            last = lines[-1].strip() if lines else "no output"
-            raise NeuroLocError(f"neuroloc_node exited with code {self.proc.returncode}: {last}")
-
-    def stop(self) -> int:
-        """SIGINT, then SIGKILL after STOP_TIMEOUT_S; the exit code."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return self.proc.returncode
 
 
 def wait_connected(client: LiveClient, node: NodeProcess | None, timeout: float) -> None:
@@ -375,7 +311,7 @@ def replay(
     if max_frames is not None and total is not None:
         total = min(total, max_frames)
     out.mkdir(parents=True, exist_ok=True)
-    env = isolated_environment(start_node)
+    env = isolated_environment() if start_node else dict(os.environ)
     domain = int(env.get("ROS_DOMAIN_ID", "0"))
     saved_env = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
     os.environ.update({k: env[k] for k in saved_env if k in env})
@@ -383,7 +319,7 @@ def replay(
     source = ImageSource(bag, image_topic, max_frames)
     try:
         if start_node:
-            command = node_command(model, image_topic, compressed, lossless, gate)
+            command = replay_node_command(model, image_topic, compressed, lossless, gate)
             node = NodeProcess(command, env, out / "node.log")
         info = bags.first_camera_info(bag, image_topic)
         client = LiveClient(domain, image_topic, compressed, None if info is None else info[1])

@@ -1,21 +1,14 @@
 """The test side of a neuroloc_node process: start/stop it, publish images, watch its outputs."""
 
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
-from rcl_interfaces.srv import GetParameters, SetParameters
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Int32
@@ -25,8 +18,8 @@ from visualization_msgs.msg import Marker
 from msg_adapters.image import rgb_to_compressed, rgb_to_image
 from msg_adapters.pose import quat_to_matrix, xyzw_to_wxyz
 from neuroloc_ros.inference import Localizer
+from neuroloc_ros.ros_client import NodeProcess, RosClient, node_command
 
-NODE = str(Path(sys.executable).parent / "neuroloc_node")
 EXTRINSIC = [0.1, -0.2, 0.3, 0.0, 0.0, 0.38268343, 0.92387953]  # 45 deg about z
 TIMEOUT = 30.0
 
@@ -47,29 +40,22 @@ def wait_until(predicate: Callable[[], bool], timeout: float = TIMEOUT, what: st
 NO_GATING = ("-p", "max_jump_m:=0.0", "-p", "max_jump_deg:=0.0")
 
 
-def start_node(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [NODE, "--ros-args", *NO_GATING, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
+def start_node(*args: str) -> NodeProcess:
+    """neuroloc_node with these ROS arguments (`-p name:=value`, `-r`, `--params-file`), gating off."""
+    return NodeProcess(node_command({}, extra=[*NO_GATING, *args]))
 
 
-def stop_node(proc: subprocess.Popen) -> str:
-    if proc.poll() is None:
-        proc.send_signal(2)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    return proc.communicate()[0]
+def stop_node(proc: NodeProcess) -> str:
+    """Stop it (SIGINT, then SIGKILL); everything it printed."""
+    proc.stop()
+    return proc.output()
 
 
-class Probe:
+class Probe(RosClient):
     """The test side: image publishers, output subscribers, parameter and lifecycle clients."""
 
     def __init__(self, domain: int) -> None:
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("neuroloc_probe", context=self.context)
+        super().__init__("neuroloc_probe", domain)
         self.lock = threading.Lock()
         self.poses: dict[tuple[int, int], PoseStamped] = {}
         self.covs: dict[tuple[int, int], PoseWithCovarianceStamped] = {}
@@ -90,14 +76,6 @@ class Probe:
         sub(Int32, "/neuroloc/grid_index", lambda m: self.indices.append(m.data), reliable)
         sub(PoseStamped, "/neuroloc/pose_rejected", self._keep(self.rejected), reliable)
         sub(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
-        self.set_client = self.node.create_client(SetParameters, "/neuroloc/set_parameters")
-        self.get_client = self.node.create_client(GetParameters, "/neuroloc/get_parameters")
-        self.lifecycle = self.node.create_client(ChangeState, "/neuroloc/change_state")
-        self.relocalize_client = self.node.create_client(Trigger, "/neuroloc/relocalize")
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
         self.next_stamp = 1
 
     def _keep(self, store: dict) -> Callable:
@@ -111,12 +89,6 @@ class Probe:
         for status in msg.status:
             if status.name == "neuroloc: localizer":
                 self.diagnostics.append({kv.key: kv.value for kv in status.values} | {"level": status.level})
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.thread.join(timeout=10)
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
 
     def diag(self, predicate: Callable[[dict], bool] = lambda d: True, what: str = "diagnostics") -> dict:
         """The first diagnostics report from now on that satisfies `predicate`."""
@@ -140,28 +112,18 @@ class Probe:
         wait_until(lambda: self.raw.get_subscription_count() > 0, what="the node's image subscription")
         wait_until(lambda: self.node.count_publishers("/neuroloc/pose") > 0, what="the pose publisher")
 
-    def _call(self, client: object, request: object, timeout: float = TIMEOUT) -> object:
-        assert client.wait_for_service(timeout_sec=TIMEOUT)
-        future = client.call_async(request)
-        wait_until(future.done, timeout=timeout, what="a service reply")
-        return future.result()
-
     def set(self, **values: object) -> list:
-        request = SetParameters.Request(
-            parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
-        )
-        return self._call(self.set_client, request).results
+        return self.set_parameters(timeout=TIMEOUT, **values)
 
     def get(self, name: str) -> object:
-        reply = self._call(self.get_client, GetParameters.Request(names=[name]))
-        return parameter_value_to_python(reply.values[0])
+        return self.get_parameter(name, timeout=TIMEOUT)
 
     def transition(self, transition_id: int = 0, label: str = "") -> bool:
         request = ChangeState.Request(transition=Transition(id=transition_id, label=label))
-        return self._call(self.lifecycle, request).success
+        return self.call(ChangeState, "/neuroloc/change_state", request, TIMEOUT).success
 
     def relocalize(self) -> Trigger.Response:
-        return self._call(self.relocalize_client, Trigger.Request(), timeout=2 * TIMEOUT)
+        return self.call(Trigger, "/neuroloc/relocalize", Trigger.Request(), 2 * TIMEOUT)
 
     def stamp(self) -> tuple[int, int]:
         self.next_stamp += 1

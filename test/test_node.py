@@ -145,7 +145,7 @@ def test_bad_messages_are_counted_and_later_frames_served(raw_input, localizer):
         rejected = int(report["rejected"])
     rgb = scene(31)
     assert_pose(probe.pose_for(image_msg(rgb)), expected_matrix(localizer, rgb, EXTRINSIC))
-    assert probe.proc.poll() is None
+    assert probe.proc.returncode is None
 
 
 def test_corrupt_compressed_data_is_rejected(probe, localizer):
@@ -271,7 +271,7 @@ def test_flood_of_100_hz_is_served_by_dropping(raw_input):
     capped = probe.diagnostics[first + 1 :]
     rss_end = rss_kb(pid)
     assert probe.set(max_rate_hz=0.0)[0].successful
-    assert probe.proc.poll() is None
+    assert probe.proc.returncode is None
 
     assert rss_end - rss_start < 60_000, f"RSS grew from {rss_start} kB to {rss_end} kB"
     assert len(uncapped) >= 2
@@ -305,7 +305,8 @@ def test_start_up_failures_end_in_one_line_and_a_non_zero_exit(
     # Started together: each process spends most of its life importing torch.
     procs = [start_node(*(a for value in values for a in ("-p", value))) for values, _ in cases]
     for proc, (_, expected) in zip(procs, cases, strict=True):
-        output = proc.communicate(timeout=120)[0]
+        proc.wait(120)
+        output = proc.output()
         assert proc.returncode != 0
         lines = [line for line in output.splitlines() if line.strip()]
         assert len(lines) == 1, output
@@ -323,7 +324,7 @@ def test_without_autostart_a_lifecycle_manager_drives_it(ros_domain, tiny_model,
         report = probe.diag()
         assert report["state"] == "unconfigured"
         assert "no such model file" in report["last_error"]
-        assert proc.poll() is None
+        assert proc.returncode is None
 
         assert probe.set(model_path=str(tiny_model))[0].successful
         assert probe.transition(Transition.TRANSITION_CONFIGURE)

@@ -263,7 +263,7 @@ def test_sigint_ends_a_rate_limited_node_within_2_s(ros_domain, tiny_model):
     try:
         probe.wait_active()
         probe.pose_for(image_msg(scene(32)))  # the worker now pauses for 100 s
-        proc.send_signal(signal.SIGINT)
+        proc.signal(signal.SIGINT)
         assert wait_exit(proc, 10) < SHUTDOWN_S
     finally:
         probe.close()
@@ -292,7 +292,7 @@ def test_invalid_transitions_by_id_are_refused_and_shutdown_exits_0(ros_domain, 
         assert not probe.transition(label="cleanup")
         assert not probe.transition(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         assert probe.diag()["state"] == "active"
-        assert proc.poll() is None
+        assert proc.returncode is None
         probe.pose_for(image_msg(scene(33)))
         assert probe.transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
         assert wait_exit(proc, 10) < SHUTDOWN_S
@@ -310,7 +310,7 @@ def test_sigint_ends_an_unconfigured_node_within_2_s(ros_domain, tiny_model):
     probe = Probe(ros_domain)
     try:
         assert probe.diag()["state"] == "unconfigured"
-        proc.send_signal(signal.SIGINT)
+        proc.signal(signal.SIGINT)
         assert wait_exit(proc, 10) < SHUTDOWN_S
     finally:
         probe.close()

@@ -2,8 +2,6 @@
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +9,7 @@ import pytest
 from test_bag_eval import IMAGE_TOPIC, write_bag
 
 from neuroloc_ros.cli import main
-
-NODE = str(Path(sys.executable).with_name("neuroloc_node"))
+from neuroloc_ros.ros_client import NodeProcess, node_command
 
 
 def per_frame(out: Path) -> dict[int, dict[str, float]]:
@@ -68,19 +65,8 @@ def test_replay_into_a_running_node(
     cut = write_bag(tmp_path / "cut", frames=12, size=(240, 320))
     mcap = cut / "cut.mcap"
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size * 2 // 3])
-    node = subprocess.Popen(
-        [
-            NODE,
-            "--ros-args",
-            "-p",
-            f"model_path:={tiny_model}",
-            "-p",
-            "image_qos:=reliable",
-            "-r",
-            f"image:={IMAGE_TOPIC}",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+    node = NodeProcess(
+        node_command({"model_path": tiny_model, "image_qos": "reliable"}, {"image": IMAGE_TOPIC})
     )
     out, cut_out = tmp_path / "live", tmp_path / "cut_live"
     try:
@@ -108,10 +94,9 @@ def test_replay_into_a_running_node(
             str(cut_out),
         ]
         assert main([*argv, "--quiet"]) == 2
-        assert node.poll() is None
+        assert node.returncode is None
     finally:
-        node.send_signal(2)
-        assert node.wait(30) == 0
+        assert node.stop() == 0
     stats = json.loads((out / "live.json").read_text())
     assert stats["sent"] == 10
     assert 0.0 <= stats["drop_rate"] < 1.0

@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -29,6 +28,7 @@ from tqdm import tqdm
 
 from neuroloc_ros import bags
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 
 LATENCY_HZ = 5.0
 DEFAULT_IMAGE = (
@@ -107,19 +107,15 @@ class BareModel:
         return statistics.median(self.times)
 
 
-class PoseMonitor:
+class PoseMonitor(RosClient):
     """The bench's side: an image publisher and a ~/pose subscriber noting arrival latencies."""
 
     def __init__(self, domain: int) -> None:
-        import rclpy
         from geometry_msgs.msg import PoseStamped
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Image
 
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("neuroloc_bench", context=self.context)
+        super().__init__("neuroloc_bench", domain)
         self.publisher = self.node.create_publisher(
             Image, "image", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
         )
@@ -130,10 +126,6 @@ class PoseMonitor:
             self._on_pose,
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
         )
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self.thread.start()
         self.msg = Image()
 
     def _on_pose(self, pose: Any) -> None:
@@ -164,24 +156,13 @@ class PoseMonitor:
             time.sleep(max(0.0, start + k / hz - time.monotonic()))
             self.send()
 
-    def close(self) -> None:
-        """Stop spinning and release this process's ROS context."""
-        import rclpy
 
-        self.executor.shutdown()
-        self.thread.join(timeout=10)
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
-
-
-def _warm_up(monitor: PoseMonitor, proc: subprocess.Popen) -> None:
+def _warm_up(monitor: PoseMonitor, proc: NodeProcess) -> None:
     """Feed the node until it has served WARM_UP_RUNS poses; fail if it exits or never answers."""
     deadline = time.monotonic() + START_TIMEOUT_S
     with tqdm(total=WARM_UP_RUNS, desc="node warm-up", file=sys.stderr, leave=False) as bar:
         while len(monitor.arrivals) < WARM_UP_RUNS:
-            if proc.poll() is not None:
-                output = proc.communicate()[0].strip().splitlines()
-                raise NeuroLocError(f"neuroloc_node exited: {output[-1] if output else proc.returncode}")
+            proc.check_alive()
             if time.monotonic() > deadline:
                 raise NeuroLocError(
                     f"neuroloc_node served no {WARM_UP_RUNS} poses in {START_TIMEOUT_S:.0f} s"
@@ -195,11 +176,10 @@ def node_timings(
     model: Path, rgb: np.ndarray, domain: int, *, threads: int, frames: int, flood_hz: float, flood_s: float
 ) -> tuple[dict[str, float], np.ndarray]:
     """Latency summary and every latency (ms) at 5 Hz, and the sustained rate under a flood."""
-    env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    command = [sys.executable, "-m", "neuroloc_ros.node", "--ros-args", "-p", f"model_path:={model}"]
-    command += ["-p", f"num_threads:={threads}"]
-    proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = NodeProcess(
+        node_command({"model_path": model, "num_threads": threads}), isolated_environment(domain)
+    )
     monitor = PoseMonitor(domain)
     try:
         monitor.set_image(rgb)
@@ -218,12 +198,7 @@ def node_timings(
         counted = [t for t, _ in monitor.arrivals if start + 1.0 <= t <= end]
     finally:
         monitor.close()
-        if proc.poll() is None:
-            proc.send_signal(2)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        proc.stop()
     summary = {
         "latency_ms_p50": float(np.percentile(latencies, 50)),
         "latency_ms_p90": float(np.percentile(latencies, 90)),

@@ -26,15 +26,11 @@ of 433 KB or less), so the node would see only part of the rate the soak plays.
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import math
 import os
-import signal
 import statistics
-import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +41,7 @@ from tqdm import tqdm
 
 from neuroloc_ros.bench.node import START_TIMEOUT_S, PoseMonitor, _warm_up, bench_image
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.ros_client import NodeProcess, isolated_environment, node_command
 
 SOAK_FACTOR = 0.9
 FLOOD_S = 4.0  # the first second of the flood is not counted
@@ -126,12 +123,10 @@ class SoakMonitor(PoseMonitor):
 
     def __init__(self, domain: int) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
-        from rcl_interfaces.srv import SetParameters
 
         super().__init__(domain)
         self.diagnostics: tuple[float, dict[str, str]] = (0.0, {})  # (monotonic arrival, values)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
-        self.parameters = self.node.create_client(SetParameters, "/neuroloc/set_parameters")
 
     def _on_diagnostics(self, array: Any) -> None:
         for status in array.status:
@@ -148,11 +143,7 @@ class SoakMonitor(PoseMonitor):
 
     def set_parameter(self, name: str, value: Any) -> Any:
         """Ask the node to set one parameter; a future of the SetParameters response."""
-        from rcl_interfaces.srv import SetParameters
-        from rclpy.parameter import Parameter
-
-        request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
-        return self.parameters.call_async(request)
+        return self.set_parameters_async(**{name: value})
 
 
 @dataclass
@@ -191,7 +182,7 @@ def soak_image(size: tuple[int, int]) -> np.ndarray:
 
 def soak(
     monitor: SoakMonitor,
-    proc: subprocess.Popen,
+    proc: NodeProcess,
     rgb: np.ndarray,
     *,
     rate_hz: float,
@@ -207,7 +198,7 @@ def soak(
     next_frame, next_rss, next_change, frame = now, now, now + param_every / 2.0, 0
     with tqdm(total=math.ceil(seconds), desc="soak", unit="s", file=sys.stderr, leave=False) as bar:
         while now < end:
-            if proc.poll() is not None:
+            if proc.returncode is not None:
                 log.crashed_at = now
                 break
             if now >= next_rss:
@@ -312,34 +303,6 @@ def summary(
     }
 
 
-def _start_node(model: Path, domain: int, threads: int) -> subprocess.Popen:
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # this process's side too
-    params = {"model_path": model, "num_threads": threads, "max_jump_m": 0.0, "max_jump_deg": 0.0}
-    command = [sys.executable, "-m", "neuroloc_ros.node", "--ros-args"]
-    for name, value in params.items():
-        command += ["-p", f"{name}:={value}"]
-    return subprocess.Popen(
-        command,
-        env=os.environ | {"ROS_DOMAIN_ID": str(domain)},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-
-
-def _stop_node(proc: subprocess.Popen) -> int | None:
-    """SIGINT, then SIGKILL after 30 s; the exit status (None when it had to be killed)."""
-    if proc.poll() is not None:
-        return proc.returncode
-    proc.send_signal(signal.SIGINT)
-    try:
-        return proc.wait(30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        return None
-
-
 def _sustained_hz(monitor: SoakMonitor) -> float:
     """Poses per second under a flood (after its first second), like `bench node`."""
     recent = [lat for _, lat in monitor.arrivals[-5:]]
@@ -367,18 +330,15 @@ def run_soak(
 ) -> dict[str, Any]:
     """Start the node, warm it up, measure its rate, soak it; the summary (see the module's doc)."""
     seconds, rgb = 60.0 * minutes, soak_image(size)
-    proc = _start_node(model, domain, threads)
-    output: collections.deque[str] = collections.deque(maxlen=20)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # this process's side too
+    params = {"model_path": model, "num_threads": threads, "max_jump_m": 0.0, "max_jump_deg": 0.0}
+    proc = NodeProcess(node_command(params), isolated_environment(domain))
     monitor = SoakMonitor(domain)
     exit_code = None
     try:
         monitor.msg = good_frames(rgb, 1)[0]
         _warm_up(monitor, proc)
-        # The node's output is read from here on, so that a long run never fills the pipe.
-        drain = threading.Thread(target=lambda: output.extend(proc.stdout), daemon=True)
-        drain.start()
-        if not monitor.parameters.wait_for_service(timeout_sec=START_TIMEOUT_S):
-            raise NeuroLocError("neuroloc_node offers no /neuroloc/set_parameters")
+        monitor.get_parameter("max_rate_hz", timeout=START_TIMEOUT_S)  # the parameter services are up
         sustained = _sustained_hz(monitor) if rate_hz is None else None
         rate = rate_hz or SOAK_FACTOR * sustained
         time.sleep(1.0)  # the frames of the flood are served or dropped by now
@@ -391,11 +351,10 @@ def run_soak(
         arrivals = list(monitor.arrivals)
     finally:
         monitor.close()
-        exit_code = _stop_node(proc)
+        exit_code = proc.stop()
     result = summary(log, arrivals, {k: after[k] - before[k] for k in NODE_COUNTS}, exit_code)
     if log.crashed_at is not None:
-        drain.join(timeout=5)
-        result["node_output_tail"] = list(output)
+        result["node_output_tail"] = proc.output().splitlines()[-20:]
     return {
         "model": str(model),
         "image_size": list(size),
