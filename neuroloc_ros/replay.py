@@ -4,7 +4,7 @@ The node runs in its own process (or, with --no-start, is one already running). 
 messages go into DDS as the recorded CDR bytes, at the recorded pace times --rate, or with
 --lossless one at a time, each after the previous image's pose came back. Poses on
 /neuroloc/pose (and grid cells on /neuroloc/grid_cell) are matched to the images on header
-stamps; the report is bag-eval's (`bag_eval.write_outputs`) plus per-frame latency_ms and, in
+stamps; the report is bag-eval's (`bag_scoring.write_outputs`) plus per-frame latency_ms and, in
 report.json's meta and live.json, latency p50/p90/max, drop rate and input/output rates.
 
 ROS isolation: a node started here runs on ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE from
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from neuroloc_ros import bags
-from neuroloc_ros.bag_eval import (
+from neuroloc_ros.bag_scoring import (
     Predictions,
     add_bag_arguments,
     gate_settings,
@@ -111,23 +111,19 @@ class LiveClient(RosClient):
         )
         self.cells = self.node.create_subscription(Marker, GRID_TOPIC, self._on_cell, reliable)
 
-    @staticmethod
-    def _stamp(msg: Any) -> int:
-        return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
     def _on_pose(self, msg: Any, rejected: bool = False) -> None:
         now = time.monotonic()
         p, q = msg.pose.position, msg.pose.orientation
         pose = (np.array([p.x, p.y, p.z]), np.array([q.w, q.x, q.y, q.z]), now)
         with self.received.cond:
-            self.received.poses[self._stamp(msg)] = pose
+            self.received.poses[bags.stamp_ns(msg)] = pose
             if rejected:
-                self.received.rejected.add(self._stamp(msg))
+                self.received.rejected.add(bags.stamp_ns(msg))
             self.received.cond.notify_all()
 
     def _on_cell(self, msg: Any) -> None:
         with self.received.cond:
-            self.received.grid_index[self._stamp(msg)] = int(msg.id)
+            self.received.grid_index[bags.stamp_ns(msg)] = int(msg.id)
 
     def connected(self) -> bool:
         """The node is active (its image subscription exists) and its poses reach us."""

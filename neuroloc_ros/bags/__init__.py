@@ -7,6 +7,7 @@ topic names (`types`).
 """
 
 from neuroloc_ros.bags.reader import (
+    Poses,
     bag_topics,
     camera_info_topic,
     first_camera_info,
@@ -14,6 +15,7 @@ from neuroloc_ros.bags.reader import (
     iter_raw,
     message_counts,
     pose_of,
+    read_poses,
     rgb_of,
     stamp_ns,
     topic_type,
@@ -55,6 +57,7 @@ __all__ = [
     "POSE_WITH_COVARIANCE_STAMPED",
     "TRANSFORM_STAMPED",
     "BagWriter",
+    "Poses",
     "bag_topics",
     "camera_info_msg",
     "camera_info_topic",
@@ -66,6 +69,7 @@ __all__ = [
     "message_counts",
     "pose_of",
     "pose_stamped_msg",
+    "read_poses",
     "rgb_of",
     "stamp_ns",
     "topic_type",

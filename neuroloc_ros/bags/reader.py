@@ -9,6 +9,7 @@ import struct
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +34,7 @@ from neuroloc_ros.bags.types import (
 from neuroloc_ros.errors import NeuroLocError, first_line
 
 __all__ = [
+    "Poses",
     "bag_topics",
     "camera_info_topic",
     "first_camera_info",
@@ -40,6 +42,7 @@ __all__ = [
     "iter_raw",
     "message_counts",
     "pose_of",
+    "read_poses",
     "rgb_of",
     "stamp_ns",
     "topic_type",
@@ -160,6 +163,38 @@ def iter_messages(
                 f"{path}: a {msgtype} message on {topic} at {timestamp} ns is corrupt"
             ) from exc
         yield timestamp, msg
+
+
+class Poses(NamedTuple):
+    """The poses of one topic in recording order, and the messages as read (bag time ns, message)."""
+
+    stamps_ns: NDArray[np.int64]
+    positions: NDArray[np.float64]
+    orientations: NDArray[np.float64]
+    messages: list[tuple[int, object]]
+
+
+def read_poses(path: str | Path, topic: str, *, keep_before_damage: bool = False) -> Poses:
+    """Every pose on `topic` (PoseStamped, PoseWithCovarianceStamped, Odometry or TransformStamped).
+
+    With `keep_before_damage`, a bag that breaks after its first pose gives the poses before the
+    damage (reading the bag's other topics reports it); else the damage raises.
+    """
+    topic_type(path, topic, POSE_TYPES)
+    messages: list[tuple[int, object]] = []
+    try:
+        for item in iter_messages(path, topic):
+            messages.append(item)
+    except NeuroLocError:
+        if not (keep_before_damage and messages):
+            raise
+    poses = [pose_of(msg) for _, msg in messages]
+    return Poses(
+        stamps_ns=np.array([stamp_ns(msg) for _, msg in messages], dtype=np.int64),
+        positions=np.reshape([p for p, _ in poses], (-1, 3)),
+        orientations=np.reshape([q for _, q in poses], (-1, 4)),
+        messages=messages,
+    )
 
 
 def _msgtype(msg: object) -> str:

@@ -53,15 +53,9 @@ def load(
 ) -> BagDataset:
     """Frames of a bag; with `holdout` N > 0 every Nth matched frame is the test split."""
     bags.topic_type(root, image_topic, bags.IMAGE_TYPES)
-    bags.topic_type(root, gt_topic, bags.POSE_TYPES)
     if holdout < 0 or holdout == 1:
         raise NeuroLocError(f"--holdout {holdout}: use 0 (whole bag) or N >= 2")
-    gt_stamps, gt_positions, gt_orientations = [], [], []
-    for _, msg in bags.iter_messages(root, gt_topic):
-        position, orientation = bags.pose_of(msg)
-        gt_stamps.append(bags.stamp_ns(msg))
-        gt_positions.append(position)
-        gt_orientations.append(orientation)
+    gt = bags.read_poses(root, gt_topic)
     image_stamps, references = [], []
     previous_time, index = None, 0
     for bag_time, msg in bags.iter_messages(root, image_topic):
@@ -71,9 +65,9 @@ def load(
         references.append((bag_time, index))
     match = match_poses(
         image_stamps,
-        gt_stamps,
-        np.reshape(gt_positions, (-1, 3)),
-        np.reshape(gt_orientations, (-1, 4)),
+        gt.stamps_ns,
+        gt.positions,
+        gt.orientations,
         round(max_gap_ms * 1e6),
     )
     intrinsics = _camera_matrix(root, image_topic)
