@@ -8,6 +8,7 @@ and the command-line arguments both commands take.
 from __future__ import annotations
 
 import argparse
+import logging
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +26,7 @@ from neuroloc_ros.node.camera import CameraContract
 from neuroloc_ros.node.gating import GateSettings, gate_trajectory
 from neuroloc_ros.node.params import DEFAULT_INTRINSICS_TOLERANCE
 
+LOG = logging.getLogger(__name__)
 PREDICTION_TOPIC = bags.POSE_TOPIC
 DEFAULT_GT_TOPIC = bags.GT_TOPIC
 PREDICTION_BAG = "predictions"
@@ -200,13 +202,13 @@ def write_outputs(
             settings, accepted = gating
             summary = gating_summary(*per_frame_errors(results), accepted[matched])
             meta["gating"] = {"settings": settings._asdict(), **summary}
-            print(format_gating(meta["gating"]))
+            LOG.info(format_gating(meta["gating"]))
         if len(results):
             return write_report(out, results, scene=scene, method=method, meta=meta, print_table=print_table)
         skip_reason = f"no image stamp lies within {max_gap_ns / 1e6:g} ms of the ground truth on {gt.topic}"
     stamps, positions, orientations, _ = predictions.arrays()
     write_tum(out / "pred.tum", stamps, positions, orientations)
-    print(f"metrics skipped: {skip_reason}; {len(predictions)} predictions in {out / 'pred.tum'}")
+    LOG.info("metrics skipped: %s; %d predictions in %s", skip_reason, len(predictions), out / "pred.tum")
     return None
 
 

@@ -3,9 +3,10 @@
 import argparse
 import errno
 import importlib
+import logging
 import os
 import sys
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from neuroloc_ros import __version__
 from neuroloc_ros.errors import NeuroLocError
@@ -47,8 +48,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _StdoutHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to whatever sys.stdout is when a record is emitted (pytest replaces it per test)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.setFormatter(logging.Formatter("%(message)s"))
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stdout
+
+    @stream.setter
+    def stream(self, _value: Any) -> None:
+        pass
+
+
+def configure_logging() -> None:
+    """Library code logs to the `neuroloc_ros` logger; the CLI shows its INFO lines on stdout."""
+    logger = logging.getLogger("neuroloc_ros")
+    logger.setLevel(logging.INFO)
+    if not any(isinstance(h, _StdoutHandler) for h in logger.handlers):
+        logger.addHandler(_StdoutHandler())
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one subcommand; user errors end in one line on stderr and exit code 2."""
+    configure_logging()
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import threading
@@ -39,6 +40,7 @@ from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 
+LOG = logging.getLogger(__name__)
 POSE_TOPIC = bags.POSE_TOPIC
 GRID_TOPIC = "/neuroloc/grid_cell"
 REJECTED_TOPIC = "/neuroloc/pose_rejected"
@@ -319,7 +321,7 @@ def replay(
             node = NodeProcess(command, env, out / "node.log")
         info = bags.first_camera_info(bag, image_topic)
         client = LiveClient(domain, image_topic, compressed, None if info is None else info[1])
-        print(f"waiting for neuroloc_node (domain {domain}) to serve {image_topic} ...", file=sys.stderr)
+        LOG.info("waiting for neuroloc_node (domain %d) to serve %s ...", domain, image_topic)
         wait_connected(client, node, START_TIMEOUT_S)
         bar = tqdm(total=total, desc="replay", unit="img", file=sys.stderr, disable=not progress)
 

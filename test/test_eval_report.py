@@ -2,6 +2,7 @@
 
 import csv
 import json
+import logging
 from pathlib import Path
 
 import cv2
@@ -29,7 +30,8 @@ def two_sequence_frames() -> FrameResults:
     )
 
 
-def test_write_report_writes_every_file_from_one_call(tmp_path: Path, capsys: pytest.CaptureFixture):
+def test_write_report_writes_every_file_from_one_call(tmp_path: Path, caplog: pytest.LogCaptureFixture):
+    caplog.set_level(logging.INFO, logger="neuroloc_ros")
     result = two_sequence_frames()
     baseline = FrameResults(**{**vars(result), "pred_position": result.true_position + np.array([0, 2.0, 0])})
     summary = write_report(tmp_path, result, scene="corridor", method="mine", baselines={"zero": baseline})
@@ -62,7 +64,9 @@ def test_write_report_writes_every_file_from_one_call(tmp_path: Path, capsys: py
     image = cv2.imread(str(tmp_path / "report.png"))
     assert image is not None
     assert image.shape[0] > 200
-    table = capsys.readouterr().out
+    table = "".join(
+        r.getMessage() + "\n" for r in caplog.records if r.name == "neuroloc_ros.evaluation.report"
+    )
     assert table == (tmp_path / "table.txt").read_text()
     assert "corridor median" in table
     row = next(line for line in table.splitlines() if line.startswith("mine "))

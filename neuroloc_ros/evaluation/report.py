@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import csv
 import json
-import sys
+import logging
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -43,6 +43,7 @@ from neuroloc_ros.evaluation.metrics import (
     uncertainty_summary,
 )
 
+LOG = logging.getLogger(__name__)
 FILES = ("report.json", "per_frame.csv", "pred.tum", "gt.tum", "report.png", "table.txt")
 
 
@@ -73,7 +74,7 @@ def write_report(
     table = format_table(summary)
     (out_dir / "table.txt").write_text(table + "\n")
     if print_table:
-        print(table, file=sys.stdout)
+        LOG.info(table)
     return summary
 
 
