@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import cv2
 import numpy as np
@@ -96,6 +96,7 @@ def warp_to_camera(rgb: NDArray[np.uint8], live: PinholeCamera, train: PinholeCa
         raise CameraInfoError(
             f"image {rgb.shape[1]}x{rgb.shape[0]} does not match camera_info {live.width}x{live.height}"
         )
-    return cv2.warpPerspective(
+    warped = cv2.warpPerspective(
         rgb, _homography(live, train), (train.width, train.height), flags=cv2.INTER_LINEAR
     )
+    return cast(NDArray[np.uint8], warped)

@@ -18,7 +18,7 @@ too short for the pixels its header declares is refused as corrupt (libjpeg woul
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import cv2
 import numpy as np
@@ -187,14 +187,14 @@ def image_to_rgb(  # noqa: PLR0917 (the Image message's fields, in its order)
     rows = buf.reshape(height, step)[:, :row_bytes]
     if encoding == "mono16":
         high = rows[:, 0::2] if is_bigendian else rows[:, 1::2]
-        return cv2.cvtColor(np.ascontiguousarray(high), cv2.COLOR_GRAY2RGB)
+        return cast(Image, cv2.cvtColor(np.ascontiguousarray(high), cv2.COLOR_GRAY2RGB))
     pixels = rows.reshape(height, width, channels) if channels > 1 else rows
     if encoding == "rgb8":
         return pixels.copy()
     if encoding.startswith("bayer_"):
         # Demosaicing reads neighbours across rows, so give OpenCV contiguous rows.
         pixels = np.ascontiguousarray(pixels)
-    return cv2.cvtColor(pixels, _TO_RGB[encoding])
+    return cast(Image, cv2.cvtColor(pixels, _TO_RGB[encoding]))
 
 
 def rgb_to_image(rgb: Image, encoding: str = "rgb8") -> tuple[int, bytes]:
@@ -207,6 +207,7 @@ def rgb_to_image(rgb: Image, encoding: str = "rgb8") -> tuple[int, bytes]:
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ImageConversionError(f"expected an (H, W, 3) uint8 array, got {rgb.shape} {rgb.dtype}")
     rgb = np.ascontiguousarray(rgb)
+    out: NDArray[np.uint8] | NDArray[np.uint16]
     if encoding == "rgb8":
         out = rgb
     elif encoding in _BAYER_CELL:
@@ -215,9 +216,8 @@ def rgb_to_image(rgb: Image, encoding: str = "rgb8") -> tuple[int, bytes]:
         for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
             out[dy::2, dx::2] = rgb[dy::2, dx::2, cell[k]]
     else:
-        out = cv2.cvtColor(rgb, _FROM_RGB[encoding])
-        if encoding == "mono16":
-            out = out.astype("<u2") * np.uint16(257)
+        gray = cast(Image, cv2.cvtColor(rgb, _FROM_RGB[encoding]))
+        out = gray.astype("<u2") * np.uint16(257) if encoding == "mono16" else gray
     return rgb.shape[1] * channels * depth, out.tobytes()
 
 
@@ -331,7 +331,7 @@ def _jpeg_header(buf: memoryview) -> _Header:
 
 
 def _header(kind: str, buf: NDArray[np.uint8]) -> _Header:
-    view = memoryview(buf)
+    view = memoryview(buf.data)
     return _png_header(view) if kind == "png" else _jpeg_header(view)
 
 
@@ -393,7 +393,7 @@ def compressed_to_rgb(fmt: str, data: Buffer, limits: ImageLimits = DEFAULT_LIMI
             f"{kind} decoded to {bgr.shape[1]}x{bgr.shape[0]}, "
             f"not the {header.width}x{header.height} of its header"
         )
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)
+    return cast(Image, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr))
 
 
 def rgb_to_compressed(rgb: Image, fmt: str = "jpeg", quality: int = 90) -> tuple[str, bytes]:

@@ -13,12 +13,12 @@ Array = NDArray[np.float64]
 
 def canonical(q: ArrayLike) -> Array:
     """Normalise quaternions (..., 4) and flip them onto the w >= 0 hemisphere."""
-    q = np.asarray(q, dtype=np.float64)
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    arr: Array = np.asarray(q, dtype=np.float64)
+    norm = np.linalg.norm(arr, axis=-1, keepdims=True)
     if np.any(norm < 1e-12):
         raise ValueError("quaternion has zero norm")
-    q = q / norm
-    return np.where(q[..., :1] < 0.0, -q, q)
+    unit: Array = arr / norm
+    return np.where(unit[..., :1] < 0.0, -unit, unit)
 
 
 def xyzw_to_wxyz(q: ArrayLike) -> Array:
@@ -51,8 +51,9 @@ def quat_multiply(a: ArrayLike, b: ArrayLike) -> Array:
 
 def quat_conjugate(q: ArrayLike) -> Array:
     """Inverse of unit quaternions (..., 4)."""
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+    arr: Array = np.asarray(q, dtype=np.float64)
+    conjugate: Array = arr * np.array([1.0, -1.0, -1.0, -1.0])
+    return conjugate
 
 
 def quat_to_matrix(q: ArrayLike) -> Array:
@@ -100,7 +101,8 @@ def matrix_to_quat(m: ArrayLike) -> Array:
 
 def rotate(q: ArrayLike, v: ArrayLike) -> Array:
     """Rotate vectors (..., 3) by unit quaternions (..., 4)."""
-    return np.einsum("...ij,...j->...i", quat_to_matrix(q), np.asarray(v, dtype=np.float64))
+    rotated: Array = np.einsum("...ij,...j->...i", quat_to_matrix(q), np.asarray(v, dtype=np.float64))
+    return rotated
 
 
 def compose(p_a: ArrayLike, q_a: ArrayLike, p_b: ArrayLike, q_b: ArrayLike) -> tuple[Array, Array]:
@@ -111,18 +113,20 @@ def compose(p_a: ArrayLike, q_a: ArrayLike, p_b: ArrayLike, q_b: ArrayLike) -> t
 
 def quat_to_rotvec(q: ArrayLike) -> Array:
     """Rotation vectors (..., 3), angle times axis in radians, of unit quaternions (..., 4)."""
-    q = canonical(q)
-    sin_half = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(sin_half, q[..., :1])
+    unit = canonical(q)
+    sin_half = np.linalg.norm(unit[..., 1:], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, unit[..., :1])
     # angle / sin(angle / 2) tends to 2 as the angle goes to zero
     scale = np.divide(angle, sin_half, out=np.full_like(angle, 2.0), where=sin_half > 1e-12)
-    return q[..., 1:] * scale
+    rotvec: Array = unit[..., 1:] * scale
+    return rotvec
 
 
 def rotation_error_deg(q_true: ArrayLike, q_pred: ArrayLike) -> Array:
     """Angle 2 acos(|q . q_hat|) between unit quaternions (..., 4), in degrees."""
     dot = np.abs(np.sum(canonical(q_true) * canonical(q_pred), axis=-1))
-    return np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+    degrees: Array = np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+    return degrees
 
 
 def slerp(q0: ArrayLike, q1: ArrayLike, t: ArrayLike) -> Array:
