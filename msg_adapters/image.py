@@ -18,7 +18,7 @@ too short for the pixels its header declares is refused as corrupt (libjpeg woul
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, cast
+from typing import NamedTuple, Protocol, cast
 
 import cv2
 import numpy as np
@@ -28,13 +28,16 @@ __all__ = [
     "DEFAULT_LIMITS",
     "ENCODINGS",
     "Buffer",
+    "CompressedImageFields",
     "Image",
     "ImageConversionError",
+    "ImageFields",
     "ImageLimits",
     "check_size",
     "compressed_size",
     "compressed_to_rgb",
     "image_to_rgb",
+    "message_to_rgb",
     "rgb_to_compressed",
     "rgb_to_image",
 ]
@@ -394,6 +397,34 @@ def compressed_to_rgb(fmt: str, data: Buffer, limits: ImageLimits = DEFAULT_LIMI
             f"not the {header.width}x{header.height} of its header"
         )
     return cast(Image, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr))
+
+
+class ImageFields(Protocol):
+    """The sensor_msgs/Image fields read here (rclpy's message and rosbags' typestore one alike)."""
+
+    encoding: str
+    height: int
+    width: int
+    step: int
+    is_bigendian: int
+    data: Buffer
+
+
+class CompressedImageFields(Protocol):
+    """The sensor_msgs/CompressedImage fields read here."""
+
+    format: str
+    data: Buffer
+
+
+def message_to_rgb(msg: ImageFields | CompressedImageFields, limits: ImageLimits = DEFAULT_LIMITS) -> Image:
+    """The RGB image of an Image or CompressedImage message (told apart by their fields)."""
+    if hasattr(msg, "encoding"):
+        raw = cast(ImageFields, msg)
+        return image_to_rgb(
+            raw.encoding, raw.height, raw.width, raw.step, raw.is_bigendian, raw.data, limits=limits
+        )
+    return compressed_to_rgb(msg.format, msg.data, limits)
 
 
 def rgb_to_compressed(rgb: Image, fmt: str = "jpeg", quality: int = 90) -> tuple[str, bytes]:

@@ -16,13 +16,11 @@ from numpy.typing import NDArray
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.errors import ReaderError
 
-from msg_adapters.image import ImageConversionError, compressed_to_rgb, image_to_rgb
+from msg_adapters.image import ImageConversionError, message_to_rgb
 from msg_adapters.pose import canonical, xyzw_to_wxyz
 from neuroloc_ros.bags.salvage import CutMcapReader, mcap_file
 from neuroloc_ros.bags.types import (
     CAMERA_INFO,
-    COMPRESSED_IMAGE,
-    IMAGE,
     IMAGE_TYPES,
     ODOMETRY,
     POSE_STAMPED,
@@ -231,10 +229,8 @@ def rgb_of(msg: object) -> NDArray[np.uint8]:
     """The HxWx3 uint8 RGB image of a sensor_msgs Image or CompressedImage."""
     msgtype = _msgtype(msg)
     try:
-        if msgtype == IMAGE:
-            return image_to_rgb(msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data)
-        if msgtype == COMPRESSED_IMAGE:
-            return compressed_to_rgb(msg.format, msg.data)
+        if msgtype in IMAGE_TYPES:
+            return message_to_rgb(msg)  # type: ignore[arg-type]  # a typestore Image or CompressedImage
     except ImageConversionError as exc:
         raise NeuroLocError(f"{msgtype} stamped {stamp_ns(msg)} ns: {exc}") from exc
     raise NeuroLocError(f"a {msgtype} message is not an image (expected one of {', '.join(IMAGE_TYPES)})")

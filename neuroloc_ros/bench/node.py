@@ -58,7 +58,7 @@ def convert_ms(rgb: np.ndarray, runs: int = 200) -> float:
     import torch
     from sensor_msgs.msg import Image
 
-    from msg_adapters.image import image_to_rgb, rgb_to_image
+    from msg_adapters.image import message_to_rgb, rgb_to_image
 
     step, data = rgb_to_image(rgb, "rgb8")
     msg = Image(height=rgb.shape[0], width=rgb.shape[1], encoding="rgb8", step=step)
@@ -66,7 +66,7 @@ def convert_ms(rgb: np.ndarray, runs: int = 200) -> float:
     times = []
     for _ in range(runs):
         start = time.perf_counter()
-        pixels = image_to_rgb(msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data)
+        pixels = message_to_rgb(msg)
         torch.from_numpy(pixels)
         times.append((time.perf_counter() - start) * 1e3)
     return statistics.median(times)

@@ -34,7 +34,7 @@ from std_msgs.msg import Header, Int32
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
-from msg_adapters.image import ImageConversionError, compressed_to_rgb, image_to_rgb
+from msg_adapters.image import ImageConversionError, message_to_rgb
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.inference import Prediction
 from neuroloc_ros.node import messages
@@ -305,14 +305,8 @@ class NeuroLocNode(LifecycleNode):
         return 1.0 / rate if rate > 0.0 else 0.0
 
     def _serve(self, msg: Image | CompressedImage, started: float) -> None:
-        limits = self.settings.image_limits
         try:
-            if isinstance(msg, CompressedImage):
-                rgb = compressed_to_rgb(msg.format, msg.data, limits)
-            else:
-                rgb = image_to_rgb(
-                    msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data, limits=limits
-                )
+            rgb = message_to_rgb(msg, self.settings.image_limits)
         except ImageConversionError as exc:
             self.stats.rejected(str(exc))
             self.get_logger().warning(f"rejected image: {exc}", throttle_duration_sec=WARN_THROTTLE_S)
