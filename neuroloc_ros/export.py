@@ -1,17 +1,20 @@
-"""TorchScript export of a NeuroLoc model with its metadata, and the `export` / `info` commands.
+"""Export of a NeuroLoc model with its metadata, and the `export` / `info` commands.
 
 The saved module is neuroloc_ros.model.exported.ExportedNeuroLoc (uint8 RGB in, metric pose out);
-its metadata travels as JSON in the TorchScript extra file `metadata.json`.
+its metadata travels as JSON in the TorchScript extra file `metadata.json`. `neuroloc export`
+freezes it for inference (neuroloc_ros.freezing); `--format onnx` writes an ONNX file instead
+(neuroloc_ros.onnx_export), `--precision int8` a quantized one (neuroloc_ros.quantize).
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import tempfile
 import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,6 +23,7 @@ from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.model.config import BACKBONES, VARIANTS, ModelConfig
 
 if TYPE_CHECKING:  # torch is imported where it is used, so `neuroloc --help` and `info` stay quick
+    import numpy as np
     from torch import nn
 
     from neuroloc_ros.checkpoint import Checkpoint, PoseStats
@@ -29,22 +33,38 @@ if TYPE_CHECKING:  # torch is imported where it is used, so `neuroloc --help` an
 
 FORMAT = "neuroloc_ros/torchscript/1"
 METADATA_FILE = "metadata.json"
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "int8")
+FILE_FORMATS = ("torchscript", "onnx")
+ONNX_INPUTS = ("uint8-rgb", "nchw-float")
 UNTRAINED_BOX = ((-5.3, -5.3, -1.3), (4.7, 4.7, 0.7))
 """10 x 10 x 2 m about the origin, shifted by 0.3 m so that no boundary of its 40 cells (5 x 8 x 1) passes
 through the origin, where an untrained network's positions fall (a boundary there would make the
 grid index flip with rounding)."""
 
 
+@dataclass(frozen=True)
+class ExportOptions:
+    """How the file is written; the defaults are the Python API's (an unfrozen TorchScript file).
+
+    `neuroloc export` freezes by default (`cli_options`). `online_memory` keeps a frozen file's
+    Hebbian storage writable (an unfrozen file's always is). `calibration` holds the uint8 RGB
+    training images an int8 file is calibrated on, `calibration_source` what the metadata says of
+    them.
+    """
+
+    file_format: str = "torchscript"
+    frozen: bool = False
+    online_memory: bool = False
+    onnx_input: str = "uint8-rgb"
+    calibration: list[np.ndarray] | None = None
+    calibration_source: dict[str, Any] | None = None
+
+
 def weights_sha256(module: nn.Module) -> str:
     """sha256 over the state dict (names in order and raw tensor bytes)."""
-    import torch
+    from neuroloc_ros.freezing import tensors_sha256
 
-    digest = hashlib.sha256()
-    for name, tensor in sorted(module.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()
+    return tensors_sha256(sorted(module.state_dict().items()))
 
 
 def build_exported(
@@ -64,7 +84,7 @@ def build_exported(
 
     if precision not in PRECISIONS:
         raise NeuroLocError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
-    net.eval()
+    net.eval()  # int8 starts from the float32 module (neuroloc_ros.quantize)
     if precision == "bf16":
         net = net.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
         if net.hebbian is not None:
@@ -82,25 +102,59 @@ def build_exported(
     )
 
 
-def _write(module: ExportedNeuroLoc, metadata: dict[str, Any], out: Path) -> Path:
-    import torch
-
-    if Path(out).is_dir():
-        raise NeuroLocError(f"{out}: is a directory, not a model file to write")
-    scripted = torch.jit.script(module)
-    metadata = {**metadata, "format": FORMAT, "package_version": __version__}
-    metadata["weights_sha256"] = weights_sha256(module.net)
+def write_atomically(out: Path, save: Callable[[Path], None]) -> Path:
+    """Call save(tmp) on a temporary file beside `out`, then rename it to `out` (never half a file)."""
     out = Path(out)
+    if out.is_dir():
+        raise NeuroLocError(f"{out}: is a directory, not a model file to write")
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=out.parent, prefix=f".{out.name}.", delete=False) as handle:
         tmp = Path(handle.name)
     try:
-        torch.jit.save(scripted, str(tmp), _extra_files={METADATA_FILE: json.dumps(metadata, indent=2)})
+        save(tmp)
         tmp.replace(out)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return out
+
+
+def _write(
+    module: ExportedNeuroLoc, metadata: dict[str, Any], out: Path, options: ExportOptions | None = None
+) -> Path:
+    """Write `module` with `metadata` in the format and form that `options` ask for."""
+    options = options or ExportOptions()
+    if options.file_format == "onnx":
+        from neuroloc_ros.onnx_export import write_onnx
+
+        return write_onnx(module, metadata, out, options)
+    if metadata.get("precision") == "int8":
+        raise NeuroLocError("precision int8 is written as an ONNX file (--format onnx)")
+    return write_torchscript(module, metadata, out, options)
+
+
+def write_torchscript(
+    module: ExportedNeuroLoc, metadata: dict[str, Any], out: Path, options: ExportOptions
+) -> Path:
+    """The TorchScript file, frozen or not; the metadata says which and whether it can write its storage."""
+    import torch
+
+    if Path(out).is_dir():
+        raise NeuroLocError(f"{out}: is a directory, not a model file to write")
+    if options.frozen:
+        from neuroloc_ros.freezing import freeze_for_inference, frozen_weights_sha256
+
+        scripted = freeze_for_inference(module, online_memory=options.online_memory)
+        sha = frozen_weights_sha256(scripted)
+    else:
+        scripted = torch.jit.script(module)
+        sha = weights_sha256(module.net)
+    metadata = {**metadata, "format": FORMAT, "package_version": __version__}
+    metadata["frozen"] = options.frozen
+    metadata["online_memory"] = options.online_memory or not options.frozen
+    metadata["weights_sha256"] = sha
+    extra = {METADATA_FILE: json.dumps(metadata, indent=2)}
+    return write_atomically(out, lambda tmp: torch.jit.save(scripted, str(tmp), _extra_files=extra))
 
 
 def _export(
@@ -115,6 +169,7 @@ def _export(
     dataset: dict[str, Any],
     validation: dict[str, Any] | None,
     uncertainty: dict[str, list[float]] | None = None,
+    options: ExportOptions | None = None,
 ) -> Path:
     module = build_exported(
         net,
@@ -141,13 +196,18 @@ def _export(
         "validation": validation,
         "uncertainty": uncertainty,
     }
-    return _write(module, metadata, out)
+    return _write(module, metadata, out, options)
 
 
 def export_checkpoint(
-    ckpt: Checkpoint, out: Path, precision: str = "fp32", *, source: str = "checkpoint"
+    ckpt: Checkpoint,
+    out: Path,
+    precision: str = "fp32",
+    *,
+    source: str = "checkpoint",
+    options: ExportOptions | None = None,
 ) -> Path:
-    """Write the TorchScript file of a trained checkpoint; `source` names it in error messages."""
+    """Write the model file of a trained checkpoint; `source` names it in error messages."""
     from neuroloc_ros.model.grid import GridSpec
     from neuroloc_ros.model.network import build_model
 
@@ -170,6 +230,7 @@ def export_checkpoint(
         dataset=ckpt.dataset,
         validation=ckpt.validation,
         uncertainty=ckpt.uncertainty,
+        options=options,
     )
 
 
@@ -189,8 +250,9 @@ def export_untrained(
     input_size: int = 256,
     precision: str = "fp32",
     seed: int = 0,
+    options: ExportOptions | None = None,
 ) -> Path:
-    """Write a TorchScript file with random weights (pose stats mean 0 / std 1), for tests and benches."""
+    """Write a model file with random weights (pose stats mean 0 / std 1), for tests and benches."""
     import torch
 
     from neuroloc_ros.checkpoint import PoseStats, default_normalization
@@ -209,7 +271,13 @@ def export_untrained(
         grid=untrained_grid(),
         dataset={},
         validation=None,
+        options=options,
     )
+
+
+def is_onnx_path(path: Path) -> bool:
+    """Whether a model file is ONNX (by its suffix, `.onnx`) rather than TorchScript."""
+    return Path(path).suffix.lower() == ".onnx"
 
 
 def read_metadata(path: Path) -> dict[str, Any]:
@@ -219,6 +287,10 @@ def read_metadata(path: Path) -> dict[str, Any]:
         raise NeuroLocError(f"{path}: is a directory, not a model file")
     if not path.is_file():
         raise NeuroLocError(f"{path}: no such model file")
+    if is_onnx_path(path):
+        from neuroloc_ros.onnx_export import read_onnx_metadata
+
+        return read_onnx_metadata(path)
     try:
         with zipfile.ZipFile(path) as archive:
             names = [n for n in archive.namelist() if n.endswith(f"/extra/{METADATA_FILE}")]
@@ -236,9 +308,43 @@ def read_metadata(path: Path) -> dict[str, Any]:
     return metadata
 
 
+def cli_options(args: argparse.Namespace) -> ExportOptions:
+    """The ExportOptions of `neuroloc export`'s flags (frozen by default); a bad combination is one line."""
+    file_format = args.format or ("onnx" if is_onnx_path(args.output) else "torchscript")
+    onnx = file_format == "onnx"
+    if args.precision == "int8" and not onnx:
+        raise NeuroLocError("export: --precision int8 writes an ONNX file (-o FILE.onnx or --format onnx)")
+    if args.precision == "bf16" and onnx:
+        raise NeuroLocError("export: an ONNX file is fp32 or int8; bf16 is for TorchScript files")
+    if args.online_memory and onnx:
+        raise NeuroLocError("export: --online-memory needs a TorchScript file (ONNX storage is fixed)")
+    if args.onnx_input is not None and not onnx:
+        raise NeuroLocError("export: --onnx-input is for ONNX files (--format onnx or -o FILE.onnx)")
+    if (args.calibration is not None) != (args.precision == "int8"):
+        raise NeuroLocError(
+            "export: --precision int8 needs --calibration FORMAT ROOT (training images to calibrate on)"
+            if args.calibration is None
+            else "export: --calibration is for --precision int8"
+        )
+    images, source = None, None
+    if args.calibration is not None:
+        from neuroloc_ros.quantize import calibration_images
+
+        images, source = calibration_images(*args.calibration, frames=args.calibration_frames)
+    return ExportOptions(
+        file_format=file_format,
+        frozen=True,
+        online_memory=args.online_memory,
+        onnx_input=args.onnx_input or ONNX_INPUTS[0],
+        calibration=images,
+        calibration_source=source,
+    )
+
+
 def _cmd_export(args: argparse.Namespace) -> int:
     if args.untrained == (args.checkpoint is not None):
         raise NeuroLocError("export: give either CHECKPOINT or --untrained")
+    options = cli_options(args)
     if args.untrained:
         out = export_untrained(
             args.output,
@@ -248,6 +354,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             input_size=args.input_size,
             precision=args.precision,
             seed=args.seed,
+            options=options,
         )
     else:
         from neuroloc_ros.checkpoint import load_checkpoint
@@ -264,7 +371,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
                     f"{args.camera_from[1]}: the {args.camera_from[0]} dataset records no intrinsics"
                 )
             ckpt = replace(ckpt, dataset={**ckpt.dataset, "camera": camera.to_dict()})
-        out = export_checkpoint(ckpt, args.output, args.precision, source=str(args.checkpoint))
+        out = export_checkpoint(
+            ckpt, args.output, args.precision, source=str(args.checkpoint), options=options
+        )
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
     return 0
 
@@ -279,12 +388,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     defaults = ModelConfig()
     p = subparsers.add_parser(
         "export",
-        help="write a self-contained TorchScript model file",
-        description="Export CHECKPOINT (or, with --untrained, random weights) as one TorchScript file.",
+        help="write a self-contained model file (TorchScript, frozen; or ONNX)",
+        description="Export CHECKPOINT (or, with --untrained, random weights) as one model file: "
+        "TorchScript frozen for inference (the default), or ONNX (--format onnx, or -o FILE.onnx).",
     )
     p.add_argument("checkpoint", nargs="?", type=Path, metavar="CHECKPOINT", help="training checkpoint")
-    p.add_argument("-o", "--output", type=Path, required=True, help="output .pt file")
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="bf16: bfloat16, channels-last")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output file (.pt; .onnx for ONNX)")
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="fp32",
+        help="bf16: bfloat16, channels-last (TorchScript); int8: quantized ONNX, needs --calibration",
+    )
+    p.add_argument("--format", choices=FILE_FORMATS, help="default: onnx for -o *.onnx, else torchscript")
+    p.add_argument(
+        "--onnx-input",
+        choices=ONNX_INPUTS,
+        help="ONNX input: uint8-rgb (default; [B, H, W, 3], preprocessing inside) or nchw-float "
+        "([B, 3, S, S], normalised, for TensorRT pipelines that preprocess themselves)",
+    )
+    p.add_argument(
+        "--online-memory",
+        action="store_true",
+        help="keep set_online_memory and a writable Hebbian storage in the frozen file",
+    )
+    p.add_argument(
+        "--calibration", nargs=2, metavar=("FORMAT", "ROOT"), help="int8: training set to calibrate on"
+    )
+    p.add_argument(
+        "--calibration-frames",
+        type=int,
+        default=128,
+        metavar="N",
+        help="training frames to calibrate on, spread over the split (%(default)s)",
+    )
     p.add_argument(
         "--camera-from",
         nargs=2,
@@ -299,5 +436,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="with --untrained")
     p.set_defaults(func=_cmd_export)
     q = subparsers.add_parser("info", help="print an exported model's metadata as JSON")
-    q.add_argument("model", type=Path, metavar="MODEL", help="exported .pt file")
+    q.add_argument("model", type=Path, metavar="MODEL", help="exported .pt or .onnx file")
     q.set_defaults(func=_cmd_info)

@@ -12,7 +12,7 @@ import torch
 
 from msg_adapters.camera import CameraInfoError, PinholeCamera
 from neuroloc_ros.errors import NeuroLocError, first_line
-from neuroloc_ros.export import read_metadata, weights_sha256
+from neuroloc_ros.export import is_onnx_path, read_metadata, weights_sha256
 from neuroloc_ros.model.grid import GridSpec
 
 
@@ -87,8 +87,39 @@ def checked_metadata(path: Path) -> tuple[dict[str, Any], int, GridSpec]:
     return metadata, size, grid
 
 
+def load_torchscript(path: Path, metadata: dict[str, Any], device: torch.device) -> torch.jit.ScriptModule:
+    """torch.jit.load with the checks of a NeuroLoc file: its methods and its weights' sha256.
+
+    A frozen file's sha256 covers its graph's constants (neuroloc_ros.freezing); an unfrozen one's
+    the state dict of its `net`.
+    """
+    from neuroloc_ros.freezing import ONLINE_MEMORY_METHOD, frozen_weights_sha256
+
+    try:
+        module = torch.jit.load(str(path), map_location=device)
+    except (RuntimeError, ValueError) as exc:
+        raise NeuroLocError(f"{path}: cannot load the model on {device} ({first_line(exc)})") from None
+    module.eval()
+    frozen = bool(metadata.get("frozen"))
+    if not frozen and not all(hasattr(module, name) for name in ("net", ONLINE_MEMORY_METHOD)):
+        raise NeuroLocError(f"{path}: not a NeuroLoc module (no net or set_online_memory)")
+    if frozen and metadata.get("online_memory") and not hasattr(module, ONLINE_MEMORY_METHOD):
+        raise NeuroLocError(f"{path}: not a NeuroLoc module (its metadata promises set_online_memory)")
+    expected = metadata.get("weights_sha256")
+    if expected is not None:
+        actual = frozen_weights_sha256(module) if frozen else weights_sha256(module.net)
+        if actual != expected:
+            raise NeuroLocError(
+                f"{path}: the weights do not match the sha256 in its metadata (a corrupted file?)"
+            )
+    return module
+
+
 class Localizer:
-    """An exported model loaded with torch.jit.load; predicts under torch.inference_mode."""
+    """An exported model: TorchScript (torch.jit.load, under torch.inference_mode) or ONNX.
+
+    The file's suffix chooses the runtime: `.onnx` runs in ONNX Runtime (neuroloc_ros.onnx_runtime).
+    """
 
     def __init__(self, path: Path, device: str = "cpu", num_threads: int | None = None) -> None:
         self.path = Path(path)
@@ -97,29 +128,62 @@ class Localizer:
         self.sha256 = file_sha256(self.path)
         if num_threads is not None:
             torch.set_num_threads(num_threads)
-        try:
-            self.device = torch.device(device)
-            self.module = torch.jit.load(str(self.path), map_location=self.device)
-        except (RuntimeError, ValueError) as exc:
-            raise NeuroLocError(
-                f"{self.path}: cannot load the model on {device} ({first_line(exc)})"
-            ) from None
-        self.module.eval()
-        if not all(hasattr(self.module, name) for name in ("net", "set_online_memory")):
-            raise NeuroLocError(f"{self.path}: not a NeuroLoc module (no net or set_online_memory)")
-        expected = self.metadata.get("weights_sha256")
-        if expected is not None and weights_sha256(self.module.net) != expected:
-            raise NeuroLocError(
-                f"{self.path}: the weights do not match the sha256 in its metadata (a corrupted file?)"
-            )
+        self.module: torch.jit.ScriptModule | None = None
+        if is_onnx_path(self.path):
+            from neuroloc_ros.onnx_runtime import OnnxModel
+
+            self.runtime = "onnxruntime"
+            self._onnx = OnnxModel(self.path, self.metadata, device, num_threads or torch.get_num_threads())
+            self._run = self._onnx.run
+        else:
+            self.runtime = "torchscript"
+            try:
+                self.device = torch.device(device)
+            except (RuntimeError, ValueError) as exc:
+                raise NeuroLocError(
+                    f"{self.path}: cannot load the model on {device} ({first_line(exc)})"
+                ) from None
+            self.module = load_torchscript(self.path, self.metadata, self.device)
+            self._run = self._run_torchscript
+
+    @property
+    def writable_storage(self) -> bool:
+        """Whether `set_online_memory(True)` can work: unfrozen files and `--online-memory` exports."""
+        return self.runtime == "torchscript" and bool(self.metadata.get("online_memory", True))
 
     def report_meta(self) -> dict[str, Any]:
         """`model_meta` of this model."""
         return model_meta(self.path, self.metadata, self.sha256)
 
     def set_online_memory(self, enabled: bool) -> None:
-        """Keep writing the Hebbian storage at inference (a no-op for variants without one)."""
+        """Keep writing the Hebbian storage at inference (a no-op for variants without one).
+
+        Refused (NeuroLocError, with the reason) on a file whose storage is fixed: a frozen export
+        without `--online-memory`, or an ONNX file. Turning it off always works.
+        """
+        if not self.writable_storage:
+            if enabled:
+                kind = "an ONNX file" if self.runtime == "onnxruntime" else "a frozen file"
+                raise NeuroLocError(
+                    f"{self.path}: online_memory needs a writable Hebbian storage, and this is {kind} "
+                    "whose storage is fixed (export the model with `neuroloc export --online-memory`)"
+                )
+            return
+        assert self.module is not None
         self.module.set_online_memory(enabled)
+
+    def _run_torchscript(self, batch: np.ndarray) -> dict[str, np.ndarray]:
+        """Run the module; on the CPU without TorchScript's profiling executor.
+
+        It has no fuser to apply on the CPU, and its first two calls per input shape (profiling,
+        then specialising) cost up to a second, again for every new image size; the steady state
+        is the same (measured in README "Measured numbers").
+        """
+        assert self.module is not None
+        optimize = self.device.type != "cpu"
+        with torch.inference_mode(), torch.jit.optimized_execution(optimize):
+            out = self.module(torch.from_numpy(np.ascontiguousarray(batch)).to(self.device))
+        return {name: value.cpu().numpy() for name, value in out.items()}
 
     def predict(self, rgb: np.ndarray) -> Prediction:
         """uint8 RGB (H, W, 3) or (B, H, W, 3) of any size -> Prediction with batch dimension."""
@@ -134,20 +198,19 @@ class Localizer:
         if min(batch.shape[:3]) == 0:
             raise NeuroLocError(f"{self.path.name}: input has an empty dimension, shape {rgb.shape}")
         try:
-            with torch.inference_mode():
-                out = self.module(torch.from_numpy(np.ascontiguousarray(batch)).to(self.device))
+            out = self._run(batch)
         except RuntimeError as exc:
             _, height, width, _ = batch.shape
             raise NeuroLocError(
                 f"{self.path}: cannot serve {width}x{height} RGB images ({first_line(exc)})"
             ) from None
+        optional = {k: out[k].astype(np.float64) for k in ("covariance", "confidence") if k in out}
         prediction = Prediction(
-            position=out["position"].cpu().numpy().astype(np.float64),
-            orientation_wxyz=out["orientation_wxyz"].cpu().numpy().astype(np.float64),
-            grid_center=out["grid_center"].cpu().numpy().astype(np.float64),
-            grid_index=out["grid_index"].cpu().numpy().astype(np.int64),
-            covariance=out["covariance"].cpu().numpy().astype(np.float64) if "covariance" in out else None,
-            confidence=out["confidence"].cpu().numpy().astype(np.float64) if "confidence" in out else None,
+            position=out["position"].astype(np.float64),
+            orientation_wxyz=out["orientation_wxyz"].astype(np.float64),
+            grid_center=out["grid_center"].astype(np.float64),
+            grid_index=out["grid_index"].astype(np.int64),
+            **optional,
         )
         bad = non_finite_frames(prediction)
         if bad:

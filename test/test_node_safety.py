@@ -341,3 +341,25 @@ def test_initial_pose_on_start_relocalizes_once_after_activation(ros_domain, tin
         output = stop_node(proc)
     assert "initial pose on start: published /initialpose" in output
     assert len(received) == 1
+
+
+def test_online_memory_on_a_frozen_file_is_refused_live_and_it_keeps_serving(node, tiny_model, tmp_path):
+    from neuroloc_ros.export import ExportOptions, export_untrained
+
+    probe = node
+    frozen = export_untrained(
+        tmp_path / "frozen.pt",
+        backbone="resnet18",
+        feat_dim=64,
+        input_size=64,
+        options=ExportOptions(frozen=True),
+    )
+    try:
+        assert probe.set(model_path=str(frozen))[0].successful
+        result = probe.set(online_memory=True)[0]
+        assert not result.successful
+        assert "frozen" in result.reason
+        assert probe.get("online_memory") is False
+        probe.pose_for(image_msg(scene(40)))
+    finally:
+        assert probe.set(model_path=str(tiny_model))[0].successful

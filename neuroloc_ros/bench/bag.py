@@ -3,10 +3,13 @@
 Both run in one process on the same images: bag-eval end to end over the bag (read, decode,
 batched inference, prediction bag; its streaming time, without start-up and report), and the
 bare model (`Localizer.predict`) on the already decoded images in batches of the same size.
-Rounds alternate; each side keeps its best round, and the median of the rounds' ratios is
-printed beside the ratio of the bests. Default: a generated bag of 640x480 JPEG CompressedImages
-with ground truth, and an untrained resnet18 model with the paper's 256 px input (D = 512). The
-fixed costs (JPEG decoding, about 2 ms a frame here) weigh more the smaller the model's input.
+Rounds alternate, and so does which side goes first in a round; each side keeps its best round,
+and the median of the rounds' ratios is printed beside the ratio of the bests. Default: a
+generated bag of 640x480 JPEG CompressedImages with ground truth, and an untrained resnet18 model
+with the paper's 256 px input (D = 512), frozen as `neuroloc export` writes it. Decoding already
+runs in bag-eval's prefetch thread, beside inference; on a machine whose cores all run inference
+it still takes their CPU time (JPEG decoding, about 2 ms a frame here), which weighs more the
+smaller the model's input.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ def bare_seconds(model: Path, images: np.ndarray, batch_size: int) -> float:
 
 
 def measure(bag: Path, model: Path, image_topic: str, batch_size: int, rounds: int) -> dict[str, Any]:
-    """Best frames/s of each side over alternating rounds, and their ratio."""
+    """Best frames/s of each side over rounds (each side first in every other one), and their ratio."""
     from neuroloc_ros import bags
     from neuroloc_ros.bag_eval import bag_eval
 
@@ -66,18 +69,22 @@ def measure(bag: Path, model: Path, image_topic: str, batch_size: int, rounds: i
     bare, ours = [], []
     with tempfile.TemporaryDirectory(prefix="neuroloc_bench_bag_") as tmp:
         for r in range(rounds):
-            bare.append(len(images) / bare_seconds(model, images, batch_size))
-            result = bag_eval(
-                bag,
-                model,
-                image_topic,
-                None,
-                Path(tmp) / f"round{r}",
-                batch_size=batch_size,
-                progress=False,
-                print_table=False,
-            )
-            ours.append(result.frames / result.seconds)
+            # The sides take turns going first, so that a drift of the machine's load favours neither.
+            for side in ("bare", "ours") if r % 2 == 0 else ("ours", "bare"):
+                if side == "bare":
+                    bare.append(len(images) / bare_seconds(model, images, batch_size))
+                    continue
+                result = bag_eval(
+                    bag,
+                    model,
+                    image_topic,
+                    None,
+                    Path(tmp) / f"round{r}",
+                    batch_size=batch_size,
+                    progress=False,
+                    print_table=False,
+                )
+                ours.append(result.frames / result.seconds)
     best_bare, best_ours = max(bare), max(ours)
     return {
         "bench": "bag",
@@ -97,18 +104,22 @@ def measure(bag: Path, model: Path, image_topic: str, batch_size: int, rounds: i
 
 def _cmd_bench_bag(args: argparse.Namespace) -> int:
     from neuroloc_ros.errors import NeuroLocError
-    from neuroloc_ros.export import export_untrained
+    from neuroloc_ros.export import ExportOptions, export_untrained
 
     if args.frames < 1 or args.rounds < 1 or args.batch_size < 1:
         raise NeuroLocError("bench bag: --frames, --rounds and --batch-size must be at least 1")
     with tempfile.TemporaryDirectory(prefix="neuroloc_bench_bag_") as tmp:
         bag = args.bag or generated_bag(Path(tmp) / "bench_bag", args.frames)
         model = args.model or export_untrained(
-            Path(tmp) / "model.pt", backbone="resnet18", feat_dim=512, input_size=256
+            Path(tmp) / "model.pt",
+            backbone="resnet18",
+            feat_dim=512,
+            input_size=256,
+            options=ExportOptions(frozen=True),  # what `neuroloc export` writes
         )
         result = measure(bag, model, args.image_topic, args.batch_size, args.rounds)
     result["bag"] = str(args.bag) if args.bag else f"generated ({args.frames} JPEG 640x480)"
-    result["model"] = str(args.model) if args.model else "untrained resnet18, D 512, 256 px"
+    result["model"] = str(args.model) if args.model else "untrained resnet18, D 512, 256 px, frozen"
     if args.json:
         print(json.dumps(result))
         return 0

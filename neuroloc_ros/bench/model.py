@@ -1,9 +1,16 @@
-"""`neuroloc bench model`: exported model vs bare ResNet34, Hebbian efficient vs reference, bf16 vs fp32.
+"""`neuroloc bench model`: each exported form against the sgemm peak and the bare backbone; Hebbian.
 
-Latencies are medians of interleaved runs in one process (batch 1, `--threads`). Each Hebbian case
-(one training step: forward with write + backward) runs in its own subprocess; its peak memory is
-the rise of the kernel's resident-set high-water mark (VmHWM, reset through /proc/self/clear_refs
-after set-up) over the resident set just before the step.
+In one process and one JSON: the sgemm peak (a 2048 x 2048 float32 matrix product), the bare
+backbone and the full model in each runtime and precision (neuroloc_ros.bench.candidates: fp32
+frozen and not, bf16, ONNX Runtime fp32, int8), each in ms per image at batch 1 with the ratio to
+the bare backbone in its own precision, and for fp32 the share of the sgemm peak its FLOPs reach.
+Latencies are medians (and minima) of interleaved runs (`--threads`), so that the machine's load
+hits all alike; the share of the peak compares the medians (and the minima) of the same rounds.
+The outputs of bf16, ONNX Runtime and int8 are compared with fp32's on real frames. The Hebbian
+storage's efficient training step is compared with the reference: each case (one training step:
+forward with write + backward) runs in its own subprocess; its peak memory is the rise of the
+kernel's resident-set high-water mark (VmHWM, reset through /proc/self/clear_refs after set-up)
+over the resident set just before the step.
 """
 
 from __future__ import annotations
@@ -21,11 +28,15 @@ from typing import Any
 
 import numpy as np
 
+from neuroloc_ros.model.config import BACKBONES
+
 HEBBIAN_DIM = 2048
 HEBBIAN_BATCHES = (1, 32, 128)
 # The reference's forward and backward hold about this many B x D x D float32 tensors at once.
 REFERENCE_COPIES = 5
 REFERENCE_MEMORY_SHARE = 0.3
+SGEMM_N = 2048
+WARMUP = 3
 DEFAULT_IMAGES = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "7scenes-sample"
 
 
@@ -109,17 +120,25 @@ def bench_hebbian(threads: int) -> dict[str, Any]:
     }
 
 
-def _latency(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str, float]:
-    """Median ms of each callable, run interleaved so drifts in machine load hit all alike."""
+def _latency(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str, dict[str, float]]:
+    """{"median": {name: ms}, "min": {name: ms}} of each callable, run interleaved.
+
+    Interleaving makes drifts in the machine's load hit all alike; WARMUP calls each come first
+    (TorchScript's profiling executor optimises on the second).
+    """
     for fn in fns.values():
-        fn()
+        for _ in range(WARMUP):
+            fn()
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(rounds):
         for name, fn in fns.items():
             start = time.perf_counter()
             fn()
             times[name].append((time.perf_counter() - start) * 1e3)
-    return {name: statistics.median(t) for name, t in times.items()}
+    return {
+        "median": {name: statistics.median(t) for name, t in times.items()},
+        "min": {name: min(t) for name, t in times.items()},
+    }
 
 
 def _images(folder: Path, size: int) -> tuple[np.ndarray, str]:
@@ -131,8 +150,29 @@ def _images(folder: Path, size: int) -> tuple[np.ndarray, str]:
     if frames and len({f.shape for f in frames}) == 1:
         return np.stack(frames), f"{len(frames)} frames from {folder}"
     rng = np.random.default_rng(0)
-    smooth = cv2.GaussianBlur(rng.integers(0, 256, (8, size, size, 3), dtype=np.uint8), (0, 0), 4)
-    return smooth, "8 blurred-noise images (no real frames found)"
+    noise = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(8)]
+    return np.stack(
+        [cv2.GaussianBlur(n, (0, 0), 4) for n in noise]
+    ), "8 blurred-noise images (no real frames)"
+
+
+def _calibration(frames: np.ndarray) -> list[np.ndarray]:
+    """The frames and their mirror images: at least MIN_CALIBRATION_FRAMES views for int8."""
+    from neuroloc_ros.quantize import MIN_CALIBRATION_FRAMES
+
+    views = list(frames) + [np.ascontiguousarray(f[:, ::-1]) for f in frames]
+    while len(views) < MIN_CALIBRATION_FRAMES:
+        views += views
+    return views
+
+
+def _output_gap(reference: Any, other: Any) -> dict[str, float]:
+    from msg_adapters.pose import rotation_error_deg
+
+    return {
+        "max_dt_m": float(np.abs(other.position - reference.position).max()),
+        "max_dq_deg": float(rotation_error_deg(reference.orientation_wxyz, other.orientation_wxyz).max()),
+    }
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -140,73 +180,126 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     import torch
     from tqdm import tqdm
 
-    from msg_adapters.pose import rotation_error_deg
-    from neuroloc_ros.checkpoint import load_checkpoint
-    from neuroloc_ros.export import export_checkpoint, export_untrained
-    from neuroloc_ros.inference import Localizer
-    from neuroloc_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
-    from neuroloc_ros.model.resnet import ResNetEncoder
+    from neuroloc_ros.bench.candidates import BACKBONE_OF, Candidate, backbones, exported_models, model_gflop
+    from neuroloc_ros.quantize import network_inputs
+    from neuroloc_ros.training.precision import cpu_has_bf16
 
     torch.set_num_threads(args.threads)
-    stages = tqdm(total=4, desc="bench model", file=sys.stderr)
+    bf16 = cpu_has_bf16()
+    stages = tqdm(total=4 if args.hebbian else 3, desc="bench model", file=sys.stderr)
+    frames, source = _images(args.images, args.size)
+    calibration = _calibration(frames)
     with tempfile.TemporaryDirectory() as tmp:
-        paths = {}
-        for precision in ("fp32", "bf16"):
-            out = Path(tmp) / f"{precision}.pt"
-            if args.checkpoint:
-                paths[precision] = export_checkpoint(load_checkpoint(args.checkpoint), out, precision)
-            else:
-                paths[precision] = export_untrained(out, input_size=args.size, precision=precision)
+        untrained = {"backbone": args.backbone, "feat_dim": args.feat_dim, "input_size": args.size}
+        models = exported_models(
+            Path(tmp), args.checkpoint, untrained, calibration, threads=args.threads, bf16=bf16
+        )
+        reference = models["fp32"]
+        meta = reference.metadata
+        size, backbone = reference.input_size, meta["backbone"]
+        norm = meta["normalization"]
+        normalised = torch.from_numpy(network_inputs(list(frames[:1]), size, norm["mean"], norm["std"])[0])
+        calibration_inputs = network_inputs(calibration, size, norm["mean"], norm["std"])
+        candidates = backbones(backbone, normalised, calibration_inputs, threads=args.threads, bf16=bf16)
         stages.update()
-        models = {p: Localizer(path) for p, path in paths.items()}
-        size = models["fp32"].input_size
-        backbone = torch.jit.script(ResNetEncoder("resnet34", 1000).eval())
-        rgb = torch.randint(0, 256, (1, size, size, 3), dtype=torch.uint8)
-        normalised = (
-            rgb.permute(0, 3, 1, 2).float() / 255 - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-        ) / (torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
+        image = np.ascontiguousarray(
+            np.random.default_rng(1).integers(0, 256, (1, size, size, 3), dtype=np.uint8)
+        )
+        for name, model in models.items():
+            candidates[name] = Candidate(lambda model=model: model.predict(image))
+        a, b = torch.randn(SGEMM_N, SGEMM_N), torch.randn(SGEMM_N, SGEMM_N)
+        candidates["sgemm"] = Candidate(lambda: a @ b)
         with torch.inference_mode():
-            ms = _latency(
-                {
-                    "full": lambda: models["fp32"].module(rgb),
-                    "backbone": lambda: backbone(normalised),
-                    "bf16": lambda: models["bf16"].module(rgb),
-                },
-                args.rounds,
-            )
+            ms = _latency({name: c.run for name, c in candidates.items()}, args.rounds)
         stages.update()
-        frames, source = _images(args.images, size)
-        fp32, bf16 = (models[p].predict(frames) for p in ("fp32", "bf16"))
+        predictions = {name: model.predict(frames) for name, model in models.items()}
         stages.update()
-        hebbian = bench_hebbian(args.threads)
+    hebbian = bench_hebbian(args.threads) if args.hebbian else None
+    if args.hebbian:
         stages.update()
     stages.close()
+    gflop = model_gflop(meta["model_config"], backbone, size)
+    sgemm_gflop = 2 * SGEMM_N**3 / 1e9
+    rows = {}
+    for name in models:
+        row = {stat: ms[stat][name] for stat in ms}
+        row["backbone"] = BACKBONE_OF[name]
+        row["ratio_to_backbone"] = ms["median"][name] / ms["median"][BACKBONE_OF[name]]
+        row["ratio_to_backbone_min"] = ms["min"][name] / ms["min"][BACKBONE_OF[name]]
+        if name in ("fp32", "fp32_frozen", "ort_fp32"):
+            for stat in ms:
+                peak = sgemm_gflop / ms[stat]["sgemm"]
+                row[f"share_of_sgemm_peak_{stat}"] = gflop["full"] / ms[stat][name] / peak
+        rows[name] = row
+    accuracy = {
+        name: _output_gap(predictions["fp32"], p) for name, p in predictions.items() if name != "fp32"
+    }
     return {
         "threads": args.threads,
         "input_size": size,
         "weights": str(args.checkpoint)
         if args.checkpoint
         else "random (untrained neuroloc/resnet34, D 2048)",
-        "full_ms": ms["full"],
-        "backbone_ms": ms["backbone"],
-        "ratio": ms["full"] / ms["backbone"],
-        "bf16_ms": ms["bf16"],
-        "bf16_speedup": ms["full"] / ms["bf16"],
-        "bf16_images": source,
-        "bf16_max_dt_m": float(np.abs(bf16.position - fp32.position).max()),
-        "bf16_max_dq_deg": float(rotation_error_deg(fp32.orientation_wxyz, bf16.orientation_wxyz).max()),
+        "rounds": args.rounds,
+        "gflop": gflop,
+        "sgemm": {
+            "n": SGEMM_N,
+            "median_ms": ms["median"]["sgemm"],
+            "gflops_median": sgemm_gflop / ms["median"]["sgemm"] * 1e3,
+            "gflops_best": sgemm_gflop / ms["min"]["sgemm"] * 1e3,
+        },
+        "backbones": {n: {stat: ms[stat][n] for stat in ms} for n in candidates if n.startswith("backbone")},
+        "models": rows,
+        "output_gap_to_fp32": accuracy,
+        "output_gap_images": source,
+        "goals": {
+            "fp32_frozen_share_of_sgemm_peak": rows["fp32_frozen"]["share_of_sgemm_peak_median"],
+            "fp32_frozen_share_goal": 0.75,
+            "int8_speedup_over_fp32_frozen": ms["median"]["fp32_frozen"] / ms["median"]["int8"],
+            "int8_speedup_over_ort_fp32": ms["median"]["ort_fp32"] / ms["median"]["int8"],
+            "int8_speedup_goal": 2.0,
+        },
+        # the keys of the previous version of this benchmark
+        "full_ms": ms["median"]["fp32"],
+        "backbone_ms": ms["median"]["backbone_fp32"],
+        "ratio": ms["median"]["fp32"] / ms["median"]["backbone_fp32"],
+        "bf16_ms": ms["median"].get("bf16"),
+        "bf16_speedup": ms["median"]["fp32_frozen"] / ms["median"]["bf16"] if bf16 else None,
         "hebbian": hebbian,
     }
 
 
 def _table(result: dict[str, Any]) -> str:
+    sgemm = result["sgemm"]
     lines = [
-        f"weights: {result['weights']}; {result['threads']} threads, {result['input_size']} px, batch 1",
-        f"full model (fp32)   {result['full_ms']:8.1f} ms",
-        f"bare ResNet34       {result['backbone_ms']:8.1f} ms   ratio {result['ratio']:.2f}",
-        f"full model (bf16)   {result['bf16_ms']:8.1f} ms   speedup {result['bf16_speedup']:.2f}x",
-        f"bf16 vs fp32 on {result['bf16_images']}: max |dt| {result['bf16_max_dt_m']:.4f} m, "
-        f"max dq {result['bf16_max_dq_deg']:.3f} deg",
+        f"weights: {result['weights']}; {result['threads']} threads, {result['input_size']} px, batch 1, "
+        f"{result['rounds']} interleaved rounds (median / min ms)",
+        f"sgemm {sgemm['n']}^3: {sgemm['gflops_median']:.0f} GFLOP/s (best {sgemm['gflops_best']:.0f}); "
+        f"full model {result['gflop']['full']:.2f} GFLOP, backbone {result['gflop']['backbone']:.2f} GFLOP",
+        "model          median     min   bare backbone (median)    ratio   share of sgemm peak",
+    ]
+    for name, row in result["models"].items():
+        share = row.get("share_of_sgemm_peak_median")
+        peak = f"{share:6.1%} (min {row['share_of_sgemm_peak_min']:.1%})" if share is not None else ""
+        backbone = result["backbones"][row["backbone"]]["median"]
+        lines.append(
+            f"{name:12s} {row['median']:8.1f} {row['min']:7.1f}   {row['backbone']:21s} {backbone:7.1f}"
+            f"   {row['ratio_to_backbone']:6.2f}   {peak}"
+        )
+    goals = result["goals"]
+    lines.append(
+        f"fp32 frozen: {goals['fp32_frozen_share_of_sgemm_peak']:.1%} of the sgemm peak (goal 75 %); "
+        f"int8 {goals['int8_speedup_over_fp32_frozen']:.2f}x fp32 frozen, "
+        f"{goals['int8_speedup_over_ort_fp32']:.2f}x ONNX Runtime fp32 (goal 2x)"
+    )
+    for name, gap in result["output_gap_to_fp32"].items():
+        lines.append(
+            f"{name} vs fp32 on {result['output_gap_images']}: max |dt| {gap['max_dt_m']:.4f} m, "
+            f"max dq {gap['max_dq_deg']:.3f} deg"
+        )
+    if result["hebbian"] is None:
+        return "\n".join(lines)
+    lines += [
         f"Hebbian D={result['hebbian']['dim']} ({result['hebbian']['step']}):",
         "     B   efficient ms   peak MB   reference ms   peak MB   speedup",
     ]
@@ -233,11 +326,20 @@ def _cmd(args: argparse.Namespace) -> int:
 
 def register(benches: argparse._SubParsersAction) -> None:
     """Add `neuroloc bench model`."""
-    p = benches.add_parser("model", help="latency, Hebbian memory/speed and bf16 accuracy of the network")
+    p = benches.add_parser(
+        "model", help="latency of every exported form against the sgemm peak and the bare backbone; Hebbian"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--size", type=int, default=256, help="input size of the untrained model (default 256)")
+    p.add_argument(
+        "--backbone", choices=BACKBONES, default="resnet34", help="of the untrained model (%(default)s)"
+    )
+    p.add_argument("--feat-dim", type=int, default=2048, help="D of the untrained model (%(default)s)")
     p.add_argument("--rounds", type=int, default=30, help="timed runs per model (default 30)")
     p.add_argument("--checkpoint", type=Path, help="trained checkpoint to use instead of random weights")
     p.add_argument("--images", type=Path, default=DEFAULT_IMAGES, help="folder with *.color.* frames")
+    p.add_argument(
+        "--no-hebbian", dest="hebbian", action="store_false", help="skip the Hebbian storage cases (shorter)"
+    )
     p.set_defaults(func=_cmd)

@@ -7,7 +7,11 @@ w >= 0), grid_center (metres, float64: the center of the cell the grid head poin
 grid_index (int64) and, for models trained with a validation split, covariance (6 x 6, float64:
 x y z in m^2, rotation about the map axes in rad^2) and confidence (float64 in [0, 1]) per frame
 (neuroloc_ros.model.uncertainty); the batch dimension only when the input has one. With `bf16` the network
-runs in bfloat16 on channels-last images while the outputs stay as above.
+runs in bfloat16 on channels-last images while the outputs stay as above; `channels_last` alone keeps
+float32 and hands the network channels-last images (faster oneDNN convolutions on x86).
+
+`pose` is the part after the preprocessing (normalised images in, the same outputs with the batch
+dimension): the ONNX export for pipelines that preprocess themselves starts there.
 """
 
 from __future__ import annotations
@@ -39,11 +43,13 @@ class ExportedNeuroLoc(nn.Module):
         grid: GridSpec,
         bf16: bool,
         uncertainty: dict[str, list[float]] | None = None,
+        channels_last: bool = False,
     ) -> None:
         super().__init__()
         self.net = net
         self.input_size = input_size
         self.bf16 = bf16
+        self.channels_last = channels_last or bf16
         self.register_buffer("image_mean", torch.tensor(list(image_mean), dtype=torch.float32))
         self.register_buffer("image_std", torch.tensor(list(image_std), dtype=torch.float32))
         self.register_buffer("pose_mean", torch.tensor(list(pose_mean), dtype=torch.float64))
@@ -59,13 +65,22 @@ class ExportedNeuroLoc(nn.Module):
         if rgb.dim() not in (3, 4) or rgb.shape[-1] != 3 or rgb.dtype != torch.uint8:
             raise ValueError("expected uint8 RGB of shape [H, W, 3] or [B, H, W, 3]")
         images = rgb if batched else rgb.unsqueeze(0)
-        x = preprocess(images, self.input_size, self.image_mean, self.image_std)
+        result = self.pose(preprocess(images, self.input_size, self.image_mean, self.image_std))
+        if not batched:
+            result = {k: v.squeeze(0) for k, v in result.items()}
+        return result
+
+    def pose(self, x: Tensor) -> dict[str, Tensor]:
+        """Normalised float32 images (B, 3, S, S) -> the outputs of `forward`, with the batch dimension."""
         if self.bf16:
-            x = x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+            x = x.to(torch.bfloat16)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         features = self.net.features(x)
         out = self.net.heads(features)
-        position = out["position"].double() * self.pose_std + self.pose_mean
-        grid_index, grid_center = self.grid(out["grid"].double() * self.pose_std + self.pose_mean)
+        metric = self.pose_std.dtype  # float64; float32 in the ONNX file for TensorRT
+        position = out["position"].to(metric) * self.pose_std + self.pose_mean
+        grid_index, grid_center = self.grid(out["grid"].to(metric) * self.pose_std + self.pose_mean)
         result = {
             "position": position,
             "orientation_wxyz": rotation_to_quat(out["rotation"].float(), self.net.rotation_kind),
@@ -78,8 +93,6 @@ class ExportedNeuroLoc(nn.Module):
             covariance, confidence = self.uncertainty(signals)
             result["covariance"] = covariance
             result["confidence"] = confidence
-        if not batched:
-            result = {k: v.squeeze(0) for k, v in result.items()}
         return result
 
     @torch.jit.export

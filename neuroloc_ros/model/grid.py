@@ -143,9 +143,12 @@ class GridCells(nn.Module):
         self.register_buffer("shape", torch.tensor(spec.shape, dtype=torch.int64))
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        """Points (N, 3) -> (index (N,), center (N, 3)); out-of-box points clamp like GridSpec."""
-        ijk = torch.floor((points.double() - self.lower) / self.cell).long()
+        """Points (N, 3) -> (index (N,), center (N, 3)); out-of-box points clamp like GridSpec.
+
+        Computed in the dtype of the box buffers (float64; float32 in the ONNX file for TensorRT).
+        """
+        ijk = torch.floor((points.to(self.lower.dtype) - self.lower) / self.cell).long()
         ijk = torch.minimum(torch.clamp(ijk, min=0), self.shape - 1)
         index = ijk[:, 0] + self.shape[0] * (ijk[:, 1] + self.shape[1] * ijk[:, 2])
-        center = self.lower + (ijk.double() + 0.5) * self.cell
+        center = self.lower + (ijk.to(self.lower.dtype) + 0.5) * self.cell
         return index, center.to(points.dtype)

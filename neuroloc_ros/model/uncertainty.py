@@ -92,8 +92,8 @@ class PoseUncertainty(nn.Module):
         self.register_buffer("tau", torch.tensor(calibration["tau"], dtype=torch.float64))
 
     def forward(self, signals: Tensor) -> tuple[Tensor, Tensor]:
-        """Signals (B, 2) -> (covariance (B, 6, 6) float64, confidence (B,) float64)."""
-        sigmas = calibrated_sigmas(signals.double(), self.coefficients)
+        """Signals (B, 2) -> (covariance (B, 6, 6), confidence (B,)) in the buffers' dtype (float64)."""
+        sigmas = calibrated_sigmas(signals.to(self.coefficients.dtype), self.coefficients)
         variances = (sigmas**2).repeat_interleave(3, dim=-1)
         confidence = 1.0 / (1.0 + sigmas[:, 0] / self.tau[0] + sigmas[:, 1] / self.tau[1])
         return torch.diag_embed(variances), confidence

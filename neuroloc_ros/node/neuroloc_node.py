@@ -147,8 +147,11 @@ class NeuroLocNode(LifecycleNode):
                 self._model = model
             self._announce(model, "now serving")
         elif self._model is not None and "online_memory" in changed:
-            with self._model_lock:
-                self._model.localizer.set_online_memory(new.online_memory)
+            try:
+                with self._model_lock:
+                    self._model.localizer.set_online_memory(new.online_memory)
+            except NeuroLocError as exc:  # a frozen or ONNX file has no writable storage
+                return SetParametersResult(successful=False, reason=str(exc))
         self.settings = new
         self._slot.wake()
         if self._subscription is not None and changed & SUBSCRIPTION_PARAMETERS:

@@ -1,0 +1,35 @@
+"""`neuroloc bench model`: one run, one JSON with the sgemm peak and every form beside its backbone."""
+
+import json
+
+from neuroloc_ros.cli import main
+from neuroloc_ros.training.precision import cpu_has_bf16
+
+SMALL = ["--backbone", "resnet18", "--feat-dim", "32", "--size", "48", "--rounds", "2", "--no-hebbian"]
+
+
+def test_one_json_has_the_peak_every_form_and_its_own_backbone(capsys):
+    assert main(["bench", "model", "--json", *SMALL]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["sgemm"]["gflops_median"] > 1
+    assert min(result["gflop"].values()) > 0
+    forms = ["fp32", "fp32_frozen", "bf16", "ort_fp32", "int8"] if cpu_has_bf16() else ["fp32", "fp32_frozen"]
+    assert set(forms) <= set(result["models"])
+    expected_backbones = {
+        "fp32": "backbone_fp32",
+        "fp32_frozen": "backbone_fp32_frozen",
+        "bf16": "backbone_bf16",
+        "ort_fp32": "backbone_ort_fp32",
+        "int8": "backbone_ort_int8",
+    }
+    for name, row in result["models"].items():
+        assert row["backbone"] == expected_backbones[name]
+        backbone = result["backbones"][row["backbone"]]
+        assert row["median"] > 0
+        assert abs(row["ratio_to_backbone"] - row["median"] / backbone["median"]) < 1e-9
+    frozen = result["models"]["fp32_frozen"]
+    assert 0 < frozen["share_of_sgemm_peak_median"] == result["goals"]["fp32_frozen_share_of_sgemm_peak"]
+    gaps = result["output_gap_to_fp32"]
+    assert gaps["fp32_frozen"]["max_dt_m"] < 1e-4
+    assert gaps["ort_fp32"]["max_dt_m"] < 1e-3
+    assert result["hebbian"] is None
