@@ -22,6 +22,7 @@ from neuroloc_ros import bags
 from neuroloc_ros.argtypes import non_negative_float, positive_float
 from neuroloc_ros.data.matching import match_poses
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.node.camera import CameraContract
 from neuroloc_ros.node.gating import GateSettings, gate_trajectory
 from neuroloc_ros.node.params import DEFAULT_INTRINSICS_TOLERANCE
@@ -142,7 +143,7 @@ class PredictionBag:
 def frame_results(
     predictions: Predictions,
     gt: GroundTruth,
-    grid: Any,
+    grid: GridSpec,
     sequence: str,
     *,
     max_gap_ns: int,
@@ -177,7 +178,7 @@ def write_outputs(
     gt: GroundTruth | None,
     skip_reason: str,
     *,
-    grid: Any,
+    grid: GridSpec,
     scene: str,
     method: str,
     meta: dict[str, Any],

@@ -27,8 +27,8 @@ if TYPE_CHECKING:  # torch is imported where it is used, so `neuroloc --help` an
     from torch import nn
 
     from neuroloc_ros.checkpoint import Checkpoint, PoseStats
+    from neuroloc_ros.gridspec import GridSpec
     from neuroloc_ros.model.exported import ExportedNeuroLoc
-    from neuroloc_ros.model.grid import GridSpec
     from neuroloc_ros.model.network import NeuroLocNet
 
 FORMAT = "neuroloc_ros/torchscript/1"
@@ -208,7 +208,7 @@ def export_checkpoint(
     options: ExportOptions | None = None,
 ) -> Path:
     """Write the model file of a trained checkpoint; `source` names it in error messages."""
-    from neuroloc_ros.model.grid import GridSpec
+    from neuroloc_ros.gridspec import GridSpec
     from neuroloc_ros.model.network import build_model
 
     cfg = ModelConfig.from_dict(ckpt.model_config)
@@ -236,7 +236,7 @@ def export_checkpoint(
 
 def untrained_grid() -> GridSpec:
     """A 10 x 10 x 2 m box around the origin in 40 cells, for models without a dataset."""
-    from neuroloc_ros.model.grid import GridSpec
+    from neuroloc_ros.gridspec import GridSpec
 
     return GridSpec.from_positions(UNTRAINED_BOX, cells=40, margin=0.0)
 

@@ -13,7 +13,7 @@ import torch
 from msg_adapters.camera import CameraInfoError, PinholeCamera
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.export import is_onnx_path, read_metadata, weights_sha256
-from neuroloc_ros.model.grid import GridSpec
+from neuroloc_ros.gridspec import GridSpec
 
 
 class NonFiniteOutputError(NeuroLocError):
@@ -73,18 +73,29 @@ def training_camera(path: Path, metadata: dict[str, Any]) -> PinholeCamera | Non
         raise NeuroLocError(f"{path}: metadata {exc}") from None
 
 
-def checked_metadata(path: Path) -> tuple[dict[str, Any], int, GridSpec]:
-    """An exported file's metadata with its input size and grid, checked without loading the model."""
-    metadata: dict[str, Any] = read_metadata(path)
-    size = metadata.get("input_size")
-    if isinstance(size, bool) or not isinstance(size, int) or size < 32:
-        raise NeuroLocError(f"{path}: metadata input_size {size!r} is not an integer >= 32")
-    try:
-        grid = GridSpec.from_dict(metadata.get("grid") or {})
-    except NeuroLocError as exc:
-        raise NeuroLocError(f"{path}: metadata {exc}") from None
-    training_camera(path, metadata)
-    return metadata, size, grid
+@dataclass(frozen=True)
+class ModelFile:
+    """What an exported file's metadata says, each field checked: for every caller of the file."""
+
+    path: Path
+    metadata: dict[str, Any]
+    input_size: int
+    grid: GridSpec
+    camera: PinholeCamera | None
+
+    @classmethod
+    def read(cls, path: Path) -> ModelFile:
+        """The file's metadata, checked without loading the model; NeuroLocError naming the field."""
+        path = Path(path)
+        metadata: dict[str, Any] = read_metadata(path)
+        size = metadata.get("input_size")
+        if isinstance(size, bool) or not isinstance(size, int) or size < 32:
+            raise NeuroLocError(f"{path}: metadata input_size {size!r} is not an integer >= 32")
+        try:
+            grid = GridSpec.from_dict(metadata.get("grid") or {})
+        except NeuroLocError as exc:
+            raise NeuroLocError(f"{path}: metadata {exc}") from None
+        return cls(path, metadata, size, grid, training_camera(path, metadata))
 
 
 def load_torchscript(path: Path, metadata: dict[str, Any], device: torch.device) -> torch.jit.ScriptModule:
@@ -123,8 +134,9 @@ class Localizer:
 
     def __init__(self, path: Path, device: str = "cpu", num_threads: int | None = None) -> None:
         self.path = Path(path)
-        self.metadata, self.input_size, self.grid = checked_metadata(self.path)
-        self.camera = training_camera(self.path, self.metadata)
+        self.file = ModelFile.read(self.path)
+        self.metadata, self.input_size, self.grid = self.file.metadata, self.file.input_size, self.file.grid
+        self.camera = self.file.camera
         self.sha256 = file_sha256(self.path)
         if num_threads is not None:
             torch.set_num_threads(num_threads)

@@ -37,6 +37,7 @@ from neuroloc_ros.bag_scoring import (
     write_outputs,
 )
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 
@@ -242,7 +243,7 @@ def live_statistics(sent: list[Sent], received: Received) -> dict[str, Any]:
 
 
 def served_frames(
-    sent: list[Sent], received: Received, grid: Any
+    sent: list[Sent], received: Received, grid: GridSpec
 ) -> tuple[Predictions, np.ndarray, np.ndarray]:
     """The predictions of the images whose pose came back (sending order), latency (ms), gate kept.
 
@@ -286,7 +287,7 @@ def replay(
     """Replay the bag's images through the node; write the report, live.json and node.log."""
     from tqdm import tqdm
 
-    from neuroloc_ros.inference import Localizer, checked_metadata, model_meta
+    from neuroloc_ros.inference import Localizer, ModelFile, model_meta
 
     gate = gate or GateSettings()
     if not rate > 0:
@@ -304,7 +305,8 @@ def replay(
         metadata, grid = checker.metadata, checker.grid
         del checker
     else:
-        metadata, _, grid = checked_metadata(model)
+        checked = ModelFile.read(model)
+        metadata, grid = checked.metadata, checked.grid
     total = bags.message_counts(bag).get(image_topic) or None
     if max_frames is not None and total is not None:
         total = min(total, max_frames)

@@ -3,7 +3,8 @@ import pytest
 import torch
 
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.model.grid import GridCells, GridSpec
+from neuroloc_ros.gridspec import GridSpec
+from neuroloc_ros.model.grid import GridCells
 
 
 def test_from_positions_pads_box_and_splits_cells_by_extent():

@@ -27,8 +27,8 @@ from visualization_msgs.msg import Marker
 
 from msg_adapters.image import ENCODINGS, compressed_to_rgb, image_to_rgb
 from neuroloc_ros.export import export_untrained
+from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.inference import Localizer, file_sha256
-from neuroloc_ros.model.grid import GridSpec
 from neuroloc_ros.node.params import FALLBACK_COVARIANCE_DIAGONAL
 
 

@@ -13,7 +13,7 @@ from neuroloc_ros.checkpoint import load_checkpoint
 from neuroloc_ros.cli import main
 from neuroloc_ros.data import open_dataset
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.model.grid import GridSpec
+from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.model.preprocess import resize_center_crop
 from neuroloc_ros.training.config import TrainConfig, load_config
 from neuroloc_ros.training.precision import check_precision, cpu_has_bf16

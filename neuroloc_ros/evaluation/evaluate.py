@@ -19,8 +19,8 @@ from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.evaluation.baselines import Retrieval, mean_pose, thumbnail, thumbnails
 from neuroloc_ros.evaluation.metrics import FrameResults
+from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.inference import Localizer, NonFiniteOutputError, uncertainty_columns
-from neuroloc_ros.model.grid import GridSpec
 
 MEAN_POSE = "mean pose"
 RETRIEVAL = "retrieval"

@@ -11,7 +11,7 @@ _WHERE = {
     "BACKBONES": "config",
     "VARIANTS": "config",
     "ModelConfig": "config",
-    "GridSpec": "grid",
+    "GridSpec": "grid",  # defined in neuroloc_ros.gridspec (numpy)
     "NeuroLocLoss": "loss",
     "NeuroLocNet": "network",
     "build_model": "network",

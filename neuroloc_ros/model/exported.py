@@ -21,7 +21,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from neuroloc_ros.model.grid import GridCells, GridSpec
+from neuroloc_ros.gridspec import GridSpec
+from neuroloc_ros.model.grid import GridCells
 from neuroloc_ros.model.network import NeuroLocNet
 from neuroloc_ros.model.preprocess import preprocess
 from neuroloc_ros.model.rotation import rotation_to_quat

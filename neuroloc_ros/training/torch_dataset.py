@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from neuroloc_ros.checkpoint import PoseStats
 from neuroloc_ros.data import PoseDataset
-from neuroloc_ros.model.grid import GridSpec
+from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.model.rotation import rotation_target
 from neuroloc_ros.training.transforms import center_crop, random_crop, resize_short_edge
 
