@@ -16,16 +16,19 @@ $(STAMP): requirements.lock setup.py setup.cfg package.xml
 
 test: setup
 	$(PY) -m ruff check .
+	$(PY) -m mypy
 	$(PY) -m pytest -q test
 
 # The fast tier: no DDS, no training (markers `ros` and `train`, see pyproject.toml).
 test-fast: setup
 	$(PY) -m ruff check .
+	$(PY) -m mypy
 	$(PY) -m pytest -q -m "not ros and not train" test
 
 lint: setup
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
+	$(PY) -m mypy
 
 demo: setup
 	$(VENV)/bin/neuroloc demo
