@@ -46,7 +46,9 @@ class PoseStats:
     def from_dict(cls, d: dict[str, Any]) -> PoseStats:
         """Inverse of to_dict."""
         try:
-            return cls(tuple(float(x) for x in d["mean"]), tuple(float(x) for x in d["std"]))
+            mx, my, mz = (float(x) for x in d["mean"])
+            sx, sy, sz = (float(x) for x in d["std"])
+            return cls((mx, my, mz), (sx, sy, sz))
         except (KeyError, TypeError, ValueError) as exc:
             raise NeuroLocError(f"pose stats: malformed mapping ({exc})") from None
 

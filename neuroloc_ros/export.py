@@ -251,8 +251,12 @@ def export_untrained(
     precision: str = "fp32",
     seed: int = 0,
     options: ExportOptions | None = None,
+    uncertainty: dict[str, list[float]] | None = None,
 ) -> Path:
-    """Write a model file with random weights (pose stats mean 0 / std 1), for tests and benches."""
+    """Write a model file with random weights (pose stats mean 0 / std 1), for tests and benches.
+
+    `uncertainty`: a calibration (coefficients and tau) to export the uncertainty outputs with.
+    """
     import torch
 
     from neuroloc_ros.checkpoint import PoseStats, default_normalization
@@ -272,6 +276,7 @@ def export_untrained(
         dataset={},
         validation=None,
         options=options,
+        uncertainty=uncertainty,
     )
 
 
@@ -318,6 +323,8 @@ def cli_options(args: argparse.Namespace) -> ExportOptions:
         raise NeuroLocError("export: an ONNX file is fp32 or int8; bf16 is for TorchScript files")
     if args.online_memory and onnx:
         raise NeuroLocError("export: --online-memory needs a TorchScript file (ONNX storage is fixed)")
+    if args.unfrozen and (onnx or args.online_memory):
+        raise NeuroLocError("export: --unfrozen is a TorchScript file that keeps its storage writable anyway")
     if args.onnx_input is not None and not onnx:
         raise NeuroLocError("export: --onnx-input is for ONNX files (--format onnx or -o FILE.onnx)")
     if (args.calibration is not None) != (args.precision == "int8"):
@@ -333,7 +340,7 @@ def cli_options(args: argparse.Namespace) -> ExportOptions:
         images, source = calibration_images(*args.calibration, frames=args.calibration_frames)
     return ExportOptions(
         file_format=file_format,
-        frozen=True,
+        frozen=not args.unfrozen,
         online_memory=args.online_memory,
         onnx_input=args.onnx_input or ONNX_INPUTS[0],
         calibration=images,
@@ -411,6 +418,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--online-memory",
         action="store_true",
         help="keep set_online_memory and a writable Hebbian storage in the frozen file",
+    )
+    p.add_argument(
+        "--unfrozen",
+        action="store_true",
+        help="TorchScript as before freezing was the default (the modules, their weights and `net`)",
     )
     p.add_argument(
         "--calibration", nargs=2, metavar=("FORMAT", "ROOT"), help="int8: training set to calibrate on"

@@ -8,8 +8,9 @@ center. `neuroloc_ros.model.grid.GridCells` is the same lookup in torch, for the
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -63,12 +64,13 @@ class GridSpec:
             if cells < 1:
                 raise NeuroLocError(f"grid spec: cells {cells} must be at least 1")
             shape = split_cells(hi - lo, cells)
-        return cls(tuple(lo.tolist()), tuple(hi.tolist()), tuple(int(n) for n in shape))
+        return cls(tuple(lo.tolist()), tuple(hi.tolist()), _ints3(shape))
 
     @property
     def cell_size(self) -> np.ndarray:
         """Edge lengths (3,) of one cell in metres."""
-        return (np.asarray(self.upper) - np.asarray(self.lower)) / np.asarray(self.shape)
+        size: np.ndarray = (np.asarray(self.upper) - np.asarray(self.lower)) / np.asarray(self.shape)
+        return size
 
     @property
     def num_cells(self) -> int:
@@ -80,7 +82,8 @@ class GridSpec:
         p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         n = np.asarray(self.shape)
         ijk = np.clip(np.floor((p - np.asarray(self.lower)) / self.cell_size), 0, n - 1).astype(np.int64)
-        return ijk[:, 0] + n[0] * (ijk[:, 1] + n[1] * ijk[:, 2])
+        flat: np.ndarray = ijk[:, 0] + n[0] * (ijk[:, 1] + n[1] * ijk[:, 2])
+        return flat
 
     def center(self, index: ArrayLike) -> np.ndarray:
         """Center (N, 3) in metres of each flat cell index (N,)."""
@@ -89,7 +92,8 @@ class GridSpec:
             raise NeuroLocError(f"grid spec: cell index outside 0..{self.num_cells - 1}")
         nx, ny, _ = self.shape
         ijk = np.stack([idx % nx, (idx // nx) % ny, idx // (nx * ny)], axis=1)
-        return np.asarray(self.lower) + (ijk + 0.5) * self.cell_size
+        centers: np.ndarray = np.asarray(self.lower) + (ijk + 0.5) * self.cell_size
+        return centers
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form."""
@@ -100,12 +104,22 @@ class GridSpec:
         """Inverse of to_dict; a malformed mapping raises NeuroLocError."""
         try:
             return cls(
-                tuple(float(x) for x in d["lower"]),
-                tuple(float(x) for x in d["upper"]),
-                tuple(int(x) for x in d["shape"]),
+                _floats3(d["lower"]),
+                _floats3(d["upper"]),
+                _ints3(d["shape"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise NeuroLocError(f"grid spec: malformed mapping ({exc})") from None
+
+
+def _floats3(values: Iterable[Any]) -> tuple[float, float, float]:
+    """`values` as a tuple of floats, typed as three: GridSpec.__post_init__ checks the count."""
+    return cast("tuple[float, float, float]", tuple(float(x) for x in values))
+
+
+def _ints3(values: Iterable[Any]) -> tuple[int, int, int]:
+    """`values` as a tuple of ints, typed as three: GridSpec.__post_init__ checks the count."""
+    return cast("tuple[int, int, int]", tuple(int(x) for x in values))
 
 
 def split_cells(widths: np.ndarray, cells: int) -> tuple[int, int, int]:

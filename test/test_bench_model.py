@@ -21,6 +21,7 @@ def test_one_json_has_the_peak_every_form_and_its_own_backbone(capsys):
         "bf16": "backbone_bf16",
         "ort_fp32": "backbone_ort_fp32",
         "int8": "backbone_ort_int8",
+        "fp32_frozen_uncertainty": "backbone_fp32_frozen",
     }
     for name, row in result["models"].items():
         assert row["backbone"] == expected_backbones[name]
@@ -33,3 +34,5 @@ def test_one_json_has_the_peak_every_form_and_its_own_backbone(capsys):
     assert gaps["fp32_frozen"]["max_dt_m"] < 1e-4
     assert gaps["ort_fp32"]["max_dt_m"] < 1e-3
     assert result["hebbian"] is None
+    cost = result["models"]["fp32_frozen_uncertainty"]["median"] / frozen["median"]
+    assert abs(result["goals"]["uncertainty_cost"] - cost) < 1e-9

@@ -132,4 +132,8 @@ def test_neuroloc_export_freezes_by_default(tmp_path, capsys):
     a, b = read_metadata(tmp_path / "a.pt"), read_metadata(tmp_path / "b.pt")
     assert (a["frozen"], a["online_memory"], b["frozen"], b["online_memory"]) == (True, False, True, True)
     Localizer(tmp_path / "b.pt").set_online_memory(True)
-    capsys.readouterr()
+    assert main([*common, "--unfrozen", "-o", str(tmp_path / "c.pt")]) == 0
+    assert read_metadata(tmp_path / "c.pt")["frozen"] is False
+    assert hasattr(Localizer(tmp_path / "c.pt").module, "net")
+    assert main([*common, "--unfrozen", "--online-memory", "-o", str(tmp_path / "d.pt")]) == 2
+    assert "--unfrozen" in capsys.readouterr().err

@@ -18,7 +18,7 @@ backbones on the normalised tensor.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ BACKBONE_OF = {
     "bf16": "backbone_bf16",
     "ort_fp32": "backbone_ort_fp32",
     "int8": "backbone_ort_int8",
+    "fp32_frozen_uncertainty": "backbone_fp32_frozen",
 }
 FORMS: dict[str, tuple[str, ExportOptions]] = {
     "fp32": ("fp32", ExportOptions()),
@@ -43,7 +44,11 @@ FORMS: dict[str, tuple[str, ExportOptions]] = {
     "bf16": ("bf16", ExportOptions(frozen=True)),
     "ort_fp32": ("fp32", ExportOptions(file_format="onnx")),
     "int8": ("int8", ExportOptions(file_format="onnx")),
+    "fp32_frozen_uncertainty": ("fp32", ExportOptions(frozen=True)),
 }
+# A calibration for timing the uncertainty outputs (the dropout-mask passes); its values do not
+# change the cost.
+TIMING_UNCERTAINTY = {"coefficients": [30.0, 0.05, 30.0, 0.02], "tau": [0.2, 0.05]}
 
 
 @dataclass(frozen=True)
@@ -76,10 +81,12 @@ def exported_models(
             continue
         options = ExportOptions(file_format="onnx", calibration=calibration) if precision == "int8" else form
         out = folder / f"{name}.{'onnx' if options.file_format == 'onnx' else 'pt'}"
+        uncertainty = TIMING_UNCERTAINTY if name == "fp32_frozen_uncertainty" else None
         if ckpt is not None:
-            export_checkpoint(ckpt, out, precision, options=options)
+            timed = replace(ckpt, uncertainty=ckpt.uncertainty or uncertainty) if uncertainty else ckpt
+            export_checkpoint(timed, out, precision, options=options)
         else:
-            export_untrained(out, precision=precision, options=options, **untrained)
+            export_untrained(out, precision=precision, options=options, uncertainty=uncertainty, **untrained)
         models[name] = Localizer(out, num_threads=threads)
     return models
 

@@ -258,6 +258,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "int8_speedup_over_fp32_frozen": ms["median"]["fp32_frozen"] / ms["median"]["int8"],
             "int8_speedup_over_ort_fp32": ms["median"]["ort_fp32"] / ms["median"]["int8"],
             "int8_speedup_goal": 2.0,
+            "uncertainty_cost": ms["median"]["fp32_frozen_uncertainty"] / ms["median"]["fp32_frozen"],
+            "uncertainty_cost_goal": 1.3,
         },
         # the keys of the previous version of this benchmark
         "full_ms": ms["median"]["fp32"],
@@ -283,14 +285,15 @@ def _table(result: dict[str, Any]) -> str:
         peak = f"{share:6.1%} (min {row['share_of_sgemm_peak_min']:.1%})" if share is not None else ""
         backbone = result["backbones"][row["backbone"]]["median"]
         lines.append(
-            f"{name:12s} {row['median']:8.1f} {row['min']:7.1f}   {row['backbone']:21s} {backbone:7.1f}"
+            f"{name:12.24s} {row['median']:8.1f} {row['min']:7.1f}   {row['backbone']:21s} {backbone:7.1f}"
             f"   {row['ratio_to_backbone']:6.2f}   {peak}"
         )
     goals = result["goals"]
     lines.append(
         f"fp32 frozen: {goals['fp32_frozen_share_of_sgemm_peak']:.1%} of the sgemm peak (goal 75 %); "
         f"int8 {goals['int8_speedup_over_fp32_frozen']:.2f}x fp32 frozen, "
-        f"{goals['int8_speedup_over_ort_fp32']:.2f}x ONNX Runtime fp32 (goal 2x)"
+        f"{goals['int8_speedup_over_ort_fp32']:.2f}x ONNX Runtime fp32 (goal 2x); uncertainty outputs "
+        f"cost {goals['uncertainty_cost']:.2f}x the frozen fp32 pass (goal <= 1.3)"
     )
     for name, gap in result["output_gap_to_fp32"].items():
         lines.append(

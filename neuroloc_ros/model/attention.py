@@ -12,6 +12,7 @@ Without it (NeuroLoc-Base, one head) x_hd = x.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -35,6 +36,9 @@ class AttentionHead(nn.Module):
 
 class DirectionEncoding(nn.Module):
     """x + flatten(xi * sin(d / 2)) with d_b = b * 2 pi / bins and xi = sigmoid(raw) in [0, 1]."""
+
+    if TYPE_CHECKING:  # buffers, for type checkers only: TorchScript cannot read PEP 563 class annotations
+        half_angle_sin: Tensor
 
     def __init__(self, bins: int, width: int) -> None:
         super().__init__()
@@ -65,4 +69,5 @@ class DirectionAttention(nn.Module):
         """(B, D) -> y (B, D)."""
         if self.encoding is not None:
             x = self.encoding(x)
-        return self.out(torch.cat([head(x) for head in self.heads], dim=1)) + x
+        y: Tensor = self.out(torch.cat([head(x) for head in self.heads], dim=1))
+        return y + x

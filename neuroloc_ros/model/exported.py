@@ -17,6 +17,7 @@ dimension): the ONNX export for pipelines that preprocess themselves starts ther
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -31,6 +32,12 @@ from neuroloc_ros.model.uncertainty import PoseUncertainty, frame_signals
 
 class ExportedNeuroLoc(nn.Module):
     """uint8 RGB in, metric pose out: the module that is scripted and saved."""
+
+    if TYPE_CHECKING:  # buffers, for type checkers only: TorchScript cannot read PEP 563 class annotations
+        image_mean: Tensor
+        image_std: Tensor
+        pose_mean: Tensor
+        pose_std: Tensor
 
     def __init__(
         self,

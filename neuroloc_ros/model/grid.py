@@ -6,6 +6,8 @@ tools); `GridCells` computes the same flat index and cell center on tensors.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor, nn
 
@@ -16,6 +18,11 @@ __all__ = ["GridCells", "GridSpec"]
 
 class GridCells(nn.Module):
     """Torch lookup: points (N, 3) in metres -> (flat index (N,) int64, cell center (N, 3))."""
+
+    if TYPE_CHECKING:  # buffers, for type checkers only: TorchScript cannot read PEP 563 class annotations
+        lower: Tensor
+        cell: Tensor
+        shape: Tensor
 
     def __init__(self, spec: GridSpec) -> None:
         super().__init__()

@@ -24,6 +24,8 @@ M (float32, also under bf16 autocast and in bf16 exports).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor, nn
 
@@ -32,11 +34,15 @@ def unit_keys(f: Tensor) -> Tensor:
     """Rows of f scaled to unit length (all-zero rows stay zero); safe for any finite size."""
     scale = f.abs().amax(dim=1, keepdim=True).clamp_min(1e-30)
     g = f / scale
-    return g / torch.linalg.vector_norm(g, dim=1, keepdim=True).clamp_min(1e-12)
+    norm: Tensor = torch.linalg.vector_norm(g, dim=1, keepdim=True)
+    return g / norm.clamp_min(1e-12)
 
 
 class HebbianStorage(nn.Module):
     """x_pc = f + ReLU(Linear(q)) with q read from the Hebbian storage M (see the module docstring)."""
+
+    if TYPE_CHECKING:  # buffers, for type checkers only: TorchScript cannot read PEP 563 class annotations
+        memory: Tensor
 
     def __init__(self, dim: int, eta_max: float = 0.1) -> None:
         super().__init__()
@@ -51,7 +57,8 @@ class HebbianStorage(nn.Module):
 
     def forward(self, f: Tensor, write: bool) -> Tensor:
         """Features (B, D) -> x_pc (B, D) in f's dtype; `write` also updates M with this batch."""
-        if torch.jit.is_scripting():
+        # torch.jit.is_scripting is public but missing from torch.jit.__all__ (mypy: not exported)
+        if torch.jit.is_scripting():  # type: ignore[attr-defined]
             return self._storage(f, write)
         return self._storage_eager(f, write)
 

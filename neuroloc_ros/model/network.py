@@ -59,7 +59,7 @@ class NeuroLocNet(nn.Module):
 
     def features(self, images: Tensor) -> Tensor:
         """Normalised images (B, 3, S, S) -> the feature (B, D) the heads read (before dropout)."""
-        x = self.encoder(images)
+        x: Tensor = self.encoder(images)
         if self.hebbian is not None:
             x = self.hebbian(x, self.training or self.online_memory)
         if self.attention is not None:

@@ -27,6 +27,7 @@ for a lost one.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -83,6 +84,11 @@ def calibrated_sigmas(signals: Tensor, coefficients: Tensor) -> Tensor:
 class PoseUncertainty(nn.Module):
     """The calibrated covariance (B, 6, 6) and confidence (B,) of a batch: the exported file's part."""
 
+    if TYPE_CHECKING:  # buffers, for type checkers only: TorchScript cannot read PEP 563 class annotations
+        masks: Tensor
+        coefficients: Tensor
+        tau: Tensor
+
     def __init__(self, dim: int, calibration: dict[str, list[float]]) -> None:
         super().__init__()
         if len(calibration.get("coefficients", [])) != 4 or len(calibration.get("tau", [])) != 2:
@@ -117,9 +123,9 @@ def calibrate(signals: Tensor, position_err: Tensor, rotation_err: Tensor) -> di
         optimizer.zero_grad()
         sigmas = calibrated_sigmas(signals, logs.exp()).clamp_min(1e-9)
         loss = (3.0 * sigmas.log() + squared / (2.0 * sigmas**2)).mean()
-        loss.backward()
+        torch.autograd.backward(loss)
         return loss
 
-    optimizer.step(nll)
+    optimizer.step(nll)  # type: ignore[no-untyped-call]  # torch leaves LBFGS.step unannotated
     tau = [float(position_err.norm(dim=-1).median()), float(rotation_err.norm(dim=-1).median())]
     return {"coefficients": logs.detach().exp().tolist(), "tau": [max(t, 1e-6) for t in tau]}
