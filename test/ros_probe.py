@@ -2,7 +2,8 @@
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -204,3 +205,17 @@ def expected_matrix(localizer: Localizer, rgb: np.ndarray, extrinsic: list[float
 
 def assert_pose(pose: PoseStamped, expected: np.ndarray) -> None:
     np.testing.assert_allclose(message_matrix(pose), expected, atol=2e-4)
+
+
+@contextmanager
+def serving(domain: int, *args: str) -> Iterator[Probe]:
+    """A node started with these ROS arguments, active, and a probe of it (`probe.proc`)."""
+    proc = start_node(*args)
+    probe = Probe(domain)
+    probe.proc = proc
+    try:
+        probe.wait_active()
+        yield probe
+    finally:
+        probe.close()
+        print(stop_node(proc))

@@ -15,16 +15,10 @@ def test_one_json_has_the_peak_every_form_and_its_own_backbone(capsys):
     assert min(result["gflop"].values()) > 0
     forms = ["fp32", "fp32_frozen", "bf16", "ort_fp32", "int8"] if cpu_has_bf16() else ["fp32", "fp32_frozen"]
     assert set(forms) <= set(result["models"])
-    expected_backbones = {
-        "fp32": "backbone_fp32",
-        "fp32_frozen": "backbone_fp32_frozen",
-        "bf16": "backbone_bf16",
-        "ort_fp32": "backbone_ort_fp32",
-        "int8": "backbone_ort_int8",
-        "fp32_frozen_uncertainty": "backbone_fp32_frozen",
-    }
+    same_runtime = {"fp32": "fp32", "fp32_frozen": "fp32_frozen", "bf16": "bf16", "ort_fp32": "ort_fp32"}
+    same_runtime |= {"int8": "ort_int8", "fp32_frozen_uncertainty": "fp32_frozen"}
     for name, row in result["models"].items():
-        assert row["backbone"] == expected_backbones[name]
+        assert row["backbone"] == f"backbone_{same_runtime[name]}"
         backbone = result["backbones"][row["backbone"]]
         assert row["median"] > 0
         assert abs(row["ratio_to_backbone"] - row["median"] / backbone["median"]) < 1e-9

@@ -18,6 +18,7 @@ from ros_probe import (
     key_of,
     message_matrix,
     scene,
+    serving,
     start_node,
     stop_node,
     wait_until,
@@ -46,16 +47,10 @@ def localizer(tiny_model: Path) -> Localizer:
 @pytest.fixture(scope="module")
 def probe(ros_domain_module: int, tiny_model: Path) -> Iterator[Probe]:
     extrinsic = "[" + ",".join(str(v) for v in EXTRINSIC) + "]"
-    proc = start_node("-p", f"model_path:={tiny_model}", "-p", f"camera_to_base:={extrinsic}")
-    probe = Probe(ros_domain_module)
-    probe.proc = proc
-    try:
-        probe.wait_active()
+    with serving(
+        ros_domain_module, "-p", f"model_path:={tiny_model}", "-p", f"camera_to_base:={extrinsic}"
+    ) as probe:
         yield probe
-    finally:
-        probe.close()
-        output = stop_node(proc)
-        print(output)
 
 
 @pytest.fixture

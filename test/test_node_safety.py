@@ -5,7 +5,7 @@ import signal
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -15,7 +15,7 @@ import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from lifecycle_msgs.msg import Transition
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_probe import Probe, image_msg, scene, start_node, stop_node, wait_until
+from ros_probe import Probe, image_msg, scene, serving, start_node, stop_node, wait_until
 from sensor_msgs.msg import CompressedImage, Image
 
 from neuroloc_ros.inference import Localizer
@@ -58,15 +58,8 @@ def raw_claiming(width: int, height: int, data: bytes) -> Image:
 
 @pytest.fixture(scope="module")
 def probe(ros_domain_module: int, tiny_model: Path) -> Iterator[Probe]:
-    proc = start_node("-p", f"model_path:={tiny_model}", "-p", "image_qos:=reliable")
-    probe = Probe(ros_domain_module)
-    probe.proc = proc
-    try:
-        probe.wait_active()
+    with serving(ros_domain_module, "-p", f"model_path:={tiny_model}", "-p", "image_qos:=reliable") as probe:
         yield probe
-    finally:
-        probe.close()
-        print(stop_node(proc))
 
 
 @pytest.fixture
@@ -257,18 +250,29 @@ def wait_exit(proc: object, seconds: float) -> float:
     return time.monotonic() - started
 
 
-def test_sigint_ends_a_rate_limited_node_within_2_s(ros_domain, tiny_model):
-    proc = start_node("-p", f"model_path:={tiny_model}", "-p", "max_rate_hz:=0.01")
-    probe = Probe(ros_domain)
+def sigint_exit_s(domain: int, *args: str, before: Callable[[Probe], object]) -> tuple[float, int, str]:
+    """Start a node, run `before` with its probe, SIGINT it: (seconds to exit, status, output)."""
+    proc = start_node(*args)
+    probe = Probe(domain)
     try:
-        probe.wait_active()
-        probe.pose_for(image_msg(scene(32)))  # the worker now pauses for 100 s
+        before(probe)
         proc.signal(signal.SIGINT)
-        assert wait_exit(proc, 10) < SHUTDOWN_S
+        seconds = wait_exit(proc, 10)
     finally:
         probe.close()
         output = stop_node(proc)
-    assert proc.returncode == 0, output
+    return seconds, proc.returncode, output
+
+
+def test_sigint_ends_a_rate_limited_node_within_2_s(ros_domain, tiny_model):
+    def serve_one(probe: Probe) -> None:
+        probe.wait_active()
+        probe.pose_for(image_msg(scene(32)))  # the worker now pauses for 100 s
+
+    args = ("-p", f"model_path:={tiny_model}", "-p", "max_rate_hz:=0.01")
+    seconds, status, output = sigint_exit_s(ros_domain, *args, before=serve_one)
+    assert seconds < SHUTDOWN_S
+    assert status == 0, output
     assert "Traceback" not in output
 
 
@@ -306,16 +310,13 @@ def test_invalid_transitions_by_id_are_refused_and_shutdown_exits_0(ros_domain, 
 
 
 def test_sigint_ends_an_unconfigured_node_within_2_s(ros_domain, tiny_model):
-    proc = start_node("-p", f"model_path:={tiny_model}", "-p", "autostart:=false")
-    probe = Probe(ros_domain)
-    try:
+    def unconfigured(probe: Probe) -> None:
         assert probe.diag()["state"] == "unconfigured"
-        proc.signal(signal.SIGINT)
-        assert wait_exit(proc, 10) < SHUTDOWN_S
-    finally:
-        probe.close()
-        output = stop_node(proc)
-    assert proc.returncode == 0, output
+
+    args = ("-p", f"model_path:={tiny_model}", "-p", "autostart:=false")
+    seconds, status, output = sigint_exit_s(ros_domain, *args, before=unconfigured)
+    assert seconds < SHUTDOWN_S
+    assert status == 0, output
 
 
 def test_initial_pose_on_start_relocalizes_once_after_activation(ros_domain, tiny_model):
