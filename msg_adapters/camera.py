@@ -11,17 +11,25 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import NamedTuple, cast
+from typing import NamedTuple, Protocol, cast
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CameraInfoError", "PinholeCamera", "camera_difference", "warp_to_camera"]
+__all__ = ["CameraInfoError", "CameraInfoFields", "PinholeCamera", "camera_difference", "warp_to_camera"]
 
 
 class CameraInfoError(ValueError):
     """CameraInfo fields that do not describe a usable pinhole camera; the message says why."""
+
+
+class CameraInfoFields(Protocol):
+    """The sensor_msgs/CameraInfo fields read here (rclpy's message and rosbags' typestore one alike)."""
+
+    k: Sequence[float] | NDArray[np.float64]
+    width: int
+    height: int
 
 
 class PinholeCamera(NamedTuple):
@@ -48,6 +56,11 @@ class PinholeCamera(NamedTuple):
         if int(width) <= 0 or int(height) <= 0:
             raise CameraInfoError(f"image size {width}x{height} is empty")
         return cls(fx, fy, cx, cy, int(width), int(height))
+
+    @classmethod
+    def from_info(cls, msg: CameraInfoFields) -> PinholeCamera:
+        """From a CameraInfo message; CameraInfoError if it describes no usable camera."""
+        return cls.from_k(msg.k, msg.width, msg.height)
 
     @classmethod
     def from_dict(cls, values: Mapping[str, float]) -> PinholeCamera:

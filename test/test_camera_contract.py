@@ -2,6 +2,7 @@
 
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -47,7 +48,7 @@ def test_unusable_camera_info_is_refused_with_the_reason(k, size, message):
     with pytest.raises(CameraInfoError, match=message):
         PinholeCamera.from_k(k, *size)
     contract = CameraContract()
-    assert message in contract.update(np.asarray(k), *size)
+    assert message in contract.update(SimpleNamespace(k=k, width=size[0], height=size[1]))
 
 
 def test_the_demo_model_records_its_training_camera():
@@ -65,7 +66,7 @@ def test_adapting_another_cameras_view_gives_the_training_cameras_pose():
     seen = np.stack([scene.renderer.render(rotations[i], positions[i], light) for i in frames])
     live = [other.render(rotations[i], positions[i], light) for i in frames]
     contract = CameraContract()
-    assert contract.update(LIVE.matrix().ravel(), LIVE.width, LIVE.height) == ""
+    assert contract.update(camera_info(LIVE)) == ""
     adapted = []
     for rgb in live:
         image, verdict = contract.apply(rgb, localizer.camera, adapt=True, tolerance=0.01)

@@ -13,7 +13,13 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from msg_adapters.camera import CameraInfoError, PinholeCamera, camera_difference, warp_to_camera
+from msg_adapters.camera import (
+    CameraInfoError,
+    CameraInfoFields,
+    PinholeCamera,
+    camera_difference,
+    warp_to_camera,
+)
 
 __all__ = ["CameraContract", "CameraVerdict"]
 
@@ -33,10 +39,10 @@ class CameraContract:
         self._live: PinholeCamera | None = None
         self._image_size: tuple[int, int] | None = None
 
-    def update(self, k: NDArray[np.float64], width: int, height: int) -> str:
-        """Take a CameraInfo's K and size; "" when kept, else why it was ignored (the old one stays)."""
+    def update(self, msg: CameraInfoFields) -> str:
+        """Take a CameraInfo; "" when kept, else why it was ignored (the old one stays)."""
         try:
-            camera = PinholeCamera.from_k(k, width, height)
+            camera = PinholeCamera.from_info(msg)
         except CameraInfoError as exc:
             return str(exc)
         with self._lock:

@@ -15,7 +15,6 @@ import time
 from dataclasses import asdict
 from typing import Any
 
-import numpy as np
 import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
@@ -277,7 +276,7 @@ class NeuroLocNode(LifecycleNode):
         self.stats.received(self._slot.put(msg))
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        problem = self._camera.update(np.asarray(msg.k), msg.width, msg.height)
+        problem = self._camera.update(msg)
         if problem:
             self.stats.camera_info_rejected(problem)
             self.get_logger().warning(
