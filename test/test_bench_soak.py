@@ -7,7 +7,8 @@ from neuroloc_ros.cli import main
 
 
 def test_short_soak_serves_rejects_bad_frames_and_applies_parameter_changes(tiny_model, ros_domain, capsys):
-    argv = ["bench", "soak", "--minutes", "0.15", "--json", "--model", str(tiny_model)]
+    # A fixed rate (the measured one depends on the machine's load): 9 s at 20 Hz, 1 frame in 8 bad.
+    argv = ["bench", "soak", "--minutes", "0.15", "--rate", "20", "--json", "--model", str(tiny_model)]
     assert main([*argv, "--domain-id", str(ros_domain)]) == 0
     result = json.loads(capsys.readouterr().out)
 
@@ -17,8 +18,8 @@ def test_short_soak_serves_rejects_bad_frames_and_applies_parameter_changes(tiny
     assert result["exit_code"] == 0
     assert set(result["goals_met"]) == {"rss_growth_mb", "p99_drift_pct", "crashes"}
     assert result["goals_met"]["crashes"]
-    assert result["sustained_hz"] > 0
-    assert result["rate_hz"] > 0
+    assert result["sustained_hz"] is None  # not measured when --rate is given
+    assert result["rate_hz"] == 20.0
     # Short runs still have two windows, each with poses, latencies and RSS samples.
     assert len(result["windows"]) == 2
     for window in result["windows"]:
