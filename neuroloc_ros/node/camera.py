@@ -7,6 +7,7 @@ The node keeps the newest usable CameraInfo; each frame is then passed as it is 
 
 from __future__ import annotations
 
+import functools
 import threading
 from typing import NamedTuple
 
@@ -22,6 +23,12 @@ from msg_adapters.camera import (
 )
 
 __all__ = ["CameraContract", "CameraVerdict"]
+
+
+@functools.lru_cache(maxsize=8)
+def _difference(live: PinholeCamera, training: PinholeCamera) -> float:
+    """camera_difference, once per pair of cameras rather than once per frame."""
+    return camera_difference(live, training)
 
 
 class CameraVerdict(NamedTuple):
@@ -67,7 +74,7 @@ class CameraContract:
         if (live.width, live.height) != (width, height):
             problem = f"camera_info {live.width}x{live.height} does not match the image {width}x{height}"
             return rgb, CameraVerdict(problem, error=True)
-        difference = camera_difference(live, training)
+        difference = _difference(live, training)
         if difference <= tolerance:
             return rgb, CameraVerdict(f"matches the training camera ({difference:.1%} of the width)")
         if adapt:

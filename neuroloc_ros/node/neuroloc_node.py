@@ -44,6 +44,7 @@ from neuroloc_ros.node.params import (
     SUBSCRIPTION_PARAMETERS,
     NodeSettings,
     ParameterSpec,
+    covariance_diagonal,
     parameter_specs,
 )
 from neuroloc_ros.node.relocalize import FrameCollector, Relocalization, average_poses, spread_problem
@@ -385,8 +386,8 @@ class NeuroLocNode(LifecycleNode):
         collected = self._collector.collect(s.relocalize_frames, s.relocalize_timeout_s)
         if isinstance(collected, str):
             return collected
-        floor = messages.output_constants(s, model).covariance[::7]
-        result = average_poses(*collected, floor_diagonal=tuple(floor))
+        floor = covariance_diagonal(s, model.localizer.metadata)
+        result = average_poses(*collected, floor_diagonal=floor)
         problem = spread_problem(result, s.relocalize_max_spread_m, s.relocalize_max_spread_deg)
         if problem:
             return problem
