@@ -8,7 +8,13 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_DATA = ROOT.parent / "shared" / "data"
+# The real samples (../shared/data/README.md): one setting, NEUROLOC_SAMPLE_DATA, defaulting to the
+# folder beside the checkout. Absent at the default: their tests skip. Set to a missing or wrong folder,
+# or absent with NEUROLOC_REQUIRE_SAMPLES=1 (.ci/run): the run stops with one line saying so.
+SAMPLE_DATA_VAR = "NEUROLOC_SAMPLE_DATA"
+REQUIRE_SAMPLES_VAR = "NEUROLOC_REQUIRE_SAMPLES"
+DEFAULT_SAMPLE_DATA = ROOT.parent / "shared" / "data"
+SAMPLES = ("7scenes-sample/stairs", "robotcar-loop")
 DOMAIN_LOCKS = Path("/tmp/neuroloc_ros_domains")
 
 ROS_FIXTURES = frozenset({"ros_domain", "ros_domain_module"})
@@ -19,6 +25,35 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if ROS_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.ros)
+
+
+def _sample_data_problem() -> tuple[Path, str | None]:
+    """The sample folder this run uses, and what is wrong with it (None when every sample is there)."""
+    folder = Path(os.environ.get(SAMPLE_DATA_VAR) or DEFAULT_SAMPLE_DATA).resolve()
+    if not folder.is_dir():
+        return folder, f"real sample data not found: {folder} is not a folder"
+    missing = [name for name in SAMPLES if not (folder / name).is_dir()]
+    if missing:
+        return folder, f"real sample data incomplete: {folder} has no {', '.join(missing)}"
+    return folder, None
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """A sample folder named explicitly (or required) must hold the samples: else one usage error."""
+    del config
+    _, problem = _sample_data_problem()
+    if problem and (os.environ.get(SAMPLE_DATA_VAR) or os.environ.get(REQUIRE_SAMPLES_VAR) == "1"):
+        why = f"{SAMPLE_DATA_VAR} is set" if os.environ.get(SAMPLE_DATA_VAR) else f"{REQUIRE_SAMPLES_VAR}=1"
+        raise pytest.UsageError(f"{problem} ({why}; see ../shared/data/README.md)")
+
+
+@pytest.fixture(scope="session")
+def sample_data() -> Path:
+    """The folder of real samples (7scenes-sample/, robotcar-loop/); the test skips when it is absent."""
+    folder, problem = _sample_data_problem()
+    if problem:
+        pytest.skip(f"{problem} (set {SAMPLE_DATA_VAR} to the folder described in ../shared/data/README.md)")
+    return folder
 
 
 # Every process a test starts inherits loopback-only discovery.

@@ -11,23 +11,28 @@ from msg_adapters.pose import quat_to_matrix
 from neuroloc_ros.data import PoseDataset, open_dataset
 from neuroloc_ros.errors import NeuroLocError
 
-LOOP = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "robotcar-loop"
 TRAVERSAL = "2014-06-26-08-53-56"
 
 
 @pytest.fixture(scope="module")
-def train_ins() -> PoseDataset:
-    return open_dataset("robotcar", LOOP, "train")
+def loop(sample_data: Path) -> Path:
+    """The real RobotCar loop poses (skipped where the samples are absent)."""
+    return sample_data / "robotcar-loop"
 
 
 @pytest.fixture(scope="module")
-def train_vo() -> PoseDataset:
-    return open_dataset("robotcar", LOOP, "train", robotcar_poses="vo")
+def train_ins(loop: Path) -> PoseDataset:
+    return open_dataset("robotcar", loop, "train")
 
 
-def test_training_translation_statistics_match_atloc(train_ins: PoseDataset) -> None:
+@pytest.fixture(scope="module")
+def train_vo(loop: Path) -> PoseDataset:
+    return open_dataset("robotcar", loop, "train", robotcar_poses="vo")
+
+
+def test_training_translation_statistics_match_atloc(train_ins: PoseDataset, loop: Path) -> None:
     assert set(train_ins.sequences()) == {"2014-06-26-08-53-56", "2014-06-26-09-24-58"}
-    stats = np.loadtxt(LOOP / "pose_stats.txt")
+    stats = np.loadtxt(loop / "pose_stats.txt")
     # pose_stats.txt lists (northing, easting, -down); our east-north-up positions are
     # (easting, northing, up).
     positions = train_ins.positions()[:, [1, 0, 2]]
@@ -35,8 +40,8 @@ def test_training_translation_statistics_match_atloc(train_ins: PoseDataset) -> 
     np.testing.assert_allclose(positions.std(axis=0), stats[1], atol=0.05, rtol=0)
 
 
-def test_test_split_skips_commented_traversals() -> None:
-    test = open_dataset("robotcar", LOOP, "test")
+def test_test_split_skips_commented_traversals(loop: Path) -> None:
+    test = open_dataset("robotcar", loop, "test")
     assert test.sequences() == {"2014-06-23-15-36-04": len(test)}
 
 
@@ -71,15 +76,17 @@ def test_vo_starts_at_the_ins_pose(train_ins: PoseDataset, train_vo: PoseDataset
     assert not np.allclose(vo.positions()[-1], train_ins.positions()[-1], atol=0.5)
 
 
-def copy_traversal(tmp_path: Path) -> Path:
+@pytest.fixture
+def traversal(tmp_path: Path, loop: Path) -> Path:
+    """One real traversal copied into a loop folder of its own."""
     root = tmp_path / "loop"
-    shutil.copytree(LOOP / TRAVERSAL, root / TRAVERSAL)
+    shutil.copytree(loop / TRAVERSAL, root / TRAVERSAL)
     (root / "train_split.txt").write_text(f"# the one traversal\n{TRAVERSAL}\n")
     return root
 
 
-def test_rows_not_good_are_ignored(tmp_path: Path) -> None:
-    root = copy_traversal(tmp_path)
+def test_rows_not_good_are_ignored(traversal: Path) -> None:
+    root = traversal
     reference = open_dataset("robotcar", root).positions()
     ins = root / TRAVERSAL / "gps" / "ins.csv"
     lines = ins.read_text().splitlines()
@@ -95,8 +102,8 @@ def test_rows_not_good_are_ignored(tmp_path: Path) -> None:
     np.testing.assert_array_equal(open_dataset("robotcar", root).positions(), reference)
 
 
-def test_bayer_images_are_demosaiced(tmp_path: Path) -> None:
-    root = copy_traversal(tmp_path)
+def test_bayer_images_are_demosaiced(traversal: Path) -> None:
+    root = traversal
     first = int((root / TRAVERSAL / "stereo.timestamps").read_text().split()[2])
     rgb = np.zeros((16, 20, 3), dtype=np.uint8)
     rgb[...] = (200, 120, 40)
@@ -116,8 +123,8 @@ def test_bayer_images_are_demosaiced(tmp_path: Path) -> None:
         data.load_image(1)
 
 
-def test_bad_input(tmp_path: Path) -> None:
-    root = copy_traversal(tmp_path)
+def test_bad_input(traversal: Path) -> None:
+    root = traversal
     (root / "train_split.txt").write_text(f"{TRAVERSAL}\n# 2014-05-14-13-50-20\n2014-01-01-00-00-00\n")
     with pytest.raises(
         NeuroLocError, match=r"train_split\.txt:3: traversal 2014-01-01-00-00-00 has no directory"

@@ -16,16 +16,20 @@ from neuroloc_ros.cli import main
 from neuroloc_ros.data import add_dataset_arguments, dataset_from_args, open_dataset
 from neuroloc_ros.errors import NeuroLocError
 
-STAIRS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-sample" / "stairs"
+
+@pytest.fixture(scope="module")
+def stairs(sample_data: Path) -> Path:
+    """The real 7-Scenes "stairs" sample (skipped where the samples are absent)."""
+    return sample_data / "7scenes-sample" / "stairs"
 
 
-def test_splits_and_poses() -> None:
-    train = open_dataset("7scenes", STAIRS, "train")
-    test = open_dataset("7scenes", STAIRS, "test")
+def test_splits_and_poses(stairs: Path) -> None:
+    train = open_dataset("7scenes", stairs, "train")
+    test = open_dataset("7scenes", stairs, "test")
     assert train.sequences() == {"seq-02": 3, "seq-03": 3}
     assert test.sequences() == {"seq-01": 3, "seq-04": 3}
     frame = test.frames[0]
-    matrix = np.loadtxt(STAIRS / "seq-01" / "frame-000000.pose.txt")
+    matrix = np.loadtxt(stairs / "seq-01" / "frame-000000.pose.txt")
     np.testing.assert_allclose(frame.position, matrix[:3, 3])
     np.testing.assert_allclose(
         quat_to_matrix(frame.orientation_wxyz), matrix[:3, :3], atol=2e-4
@@ -36,32 +40,33 @@ def test_splits_and_poses() -> None:
     np.testing.assert_allclose(train.positions().mean(axis=0), train.describe()["position_mean"])
 
 
-def test_load_image_reads_the_jpg() -> None:
-    data = open_dataset("7scenes", STAIRS, "train")
+def test_load_image_reads_the_jpg(stairs: Path) -> None:
+    data = open_dataset("7scenes", stairs, "train")
     rgb = data.load_image(0)
     assert rgb.shape == (480, 640, 3)
     assert rgb.dtype == np.uint8
-    bgr = cv2.imread(str(STAIRS / "seq-02" / "frame-000000.color.jpg"))
+    bgr = cv2.imread(str(stairs / "seq-02" / "frame-000000.color.jpg"))
     np.testing.assert_array_equal(rgb, bgr[..., ::-1])
 
 
-def copy_poses(tmp_path: Path) -> Path:
+@pytest.fixture
+def poses(tmp_path: Path, stairs: Path) -> Path:
     """The sample without its images: split files and pose files only."""
     root = tmp_path / "stairs"
     root.mkdir()
-    for path in STAIRS.rglob("*.txt"):
-        target = root / path.relative_to(STAIRS)
+    for path in stairs.rglob("*.txt"):
+        target = root / path.relative_to(stairs)
         target.parent.mkdir(exist_ok=True)
         shutil.copy(path, target)
     return root
 
 
-def test_info_without_images(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    root = copy_poses(tmp_path)
+def test_info_without_images(poses: Path, stairs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = poses
     assert not list(root.rglob("*.jpg"))
     assert main(["data", "info", "7scenes", str(root), "--split", "test", "--json"]) == 0
     without = json.loads(capsys.readouterr().out)
-    assert main(["data", "info", "7scenes", str(STAIRS), "--split", "test", "--json"]) == 0
+    assert main(["data", "info", "7scenes", str(stairs), "--split", "test", "--json"]) == 0
     full = json.loads(capsys.readouterr().out)
     assert without["frames"] == full["frames"] == 6
     assert without["sequences"] == {"seq-01": 3, "seq-04": 3}
@@ -74,15 +79,15 @@ def test_info_without_images(tmp_path: Path, capsys: pytest.CaptureFixture[str])
         open_dataset("7scenes", root).load_image(0)
 
 
-def test_png_preferred_over_jpg(tmp_path: Path) -> None:
-    root = copy_poses(tmp_path)
+def test_png_preferred_over_jpg(poses: Path) -> None:
+    root = poses
     png = np.full((4, 5, 3), (10, 20, 30), dtype=np.uint8)
     cv2.imwrite(str(root / "seq-02" / "frame-000000.color.png"), png[..., ::-1])
     np.testing.assert_array_equal(open_dataset("7scenes", root).load_image(0), png)
 
 
-def test_intrinsics_of_a_rendered_scene(tmp_path: Path) -> None:
-    root = copy_poses(tmp_path)
+def test_intrinsics_of_a_rendered_scene(poses: Path) -> None:
+    root = poses
     K = [[58.5, 0.0, 32.0], [0.0, 58.5, 24.0], [0.0, 0.0, 1.0]]
     (root / "synth.json").write_text(json.dumps({"intrinsics": {"K": K}}))
     np.testing.assert_array_equal(open_dataset("7scenes", root).frames[0].intrinsics, K)
@@ -91,8 +96,8 @@ def test_intrinsics_of_a_rendered_scene(tmp_path: Path) -> None:
         open_dataset("7scenes", root)
 
 
-def test_malformed_pose_line(tmp_path: Path) -> None:
-    root = copy_poses(tmp_path)
+def test_malformed_pose_line(poses: Path) -> None:
+    root = poses
     pose = root / "seq-03" / "frame-000001.pose.txt"
     lines = pose.read_text().splitlines()
     lines[1] = "0.1 0.2 zero 0.4"
@@ -101,8 +106,8 @@ def test_malformed_pose_line(tmp_path: Path) -> None:
         open_dataset("7scenes", root)
 
 
-def test_split_naming_an_absent_sequence(tmp_path: Path) -> None:
-    root = copy_poses(tmp_path)
+def test_split_naming_an_absent_sequence(poses: Path) -> None:
+    root = poses
     (root / "TrainSplit.txt").write_text("sequence2\nsequence9\n")
     with pytest.raises(NeuroLocError, match=r"TrainSplit\.txt:2: sequence sequence9 has no directory"):
         open_dataset("7scenes", root)
@@ -122,15 +127,15 @@ def test_missing_split_file_through_the_cli(tmp_path: Path) -> None:
     assert result.stderr == f"neuroloc: error: {tmp_path / 'TrainSplit.txt'}: file not found\n"
 
 
-def test_dataset_arguments_and_options() -> None:
+def test_dataset_arguments_and_options(stairs: Path) -> None:
     parser = argparse.ArgumentParser()
     add_dataset_arguments(parser)
-    args = parser.parse_args(["7scenes", str(STAIRS), "--holdout", "3"])
+    args = parser.parse_args(["7scenes", str(stairs), "--holdout", "3"])
     # Options of other formats are ignored by this one.
     assert len(dataset_from_args(args, "test")) == 6
     with pytest.raises(NeuroLocError, match="format 7scenes takes no option holdout"):
-        open_dataset("7scenes", STAIRS, holdout=3)
+        open_dataset("7scenes", stairs, holdout=3)
     with pytest.raises(NeuroLocError, match="unknown dataset format 'colmap'"):
-        open_dataset("colmap", STAIRS)
+        open_dataset("colmap", stairs)
     with pytest.raises(NeuroLocError, match="unknown split 'val'"):
-        open_dataset("7scenes", STAIRS, "val")
+        open_dataset("7scenes", stairs, "val")

@@ -165,8 +165,8 @@ def test_jpeg_formats_decode_close(fmt):
     assert np.abs(out.astype(int) - rgb.astype(int)).mean() < 3
 
 
-def test_compressed_matches_opencv_decoding_of_a_real_jpeg():
-    path = Path(__file__).resolve().parents[2] / "shared/data/7scenes-sample/stairs/seq-01"
+def test_compressed_matches_opencv_decoding_of_a_real_jpeg(sample_data: Path):
+    path = sample_data / "7scenes-sample/stairs/seq-01"
     jpg = sorted(path.glob("*.color.jpg"))[0]
     expected = cv2.cvtColor(cv2.imread(str(jpg)), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(compressed_to_rgb("jpeg", jpg.read_bytes()), expected)
