@@ -21,7 +21,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", _files("config", "*.yaml") + _files("config", "*.rviz")),
         (f"share/{PACKAGE}/launch", _files("launch", "*.launch.py")),
-        (f"share/{PACKAGE}/models", _files("models", "*.pt")),
+        (f"share/{PACKAGE}/models", _files("models", "*.pt") + _files("models", "*.map")),
         (f"share/{PACKAGE}/bags/demo", _files("bags/demo")),
     ],
     package_data={PACKAGE: ["py.typed"], "msg_adapters": ["py.typed"]},
