@@ -31,7 +31,6 @@ setup(
     maintainer_email="dev@neuroloc-ros.invalid",
     description="NeuroLoc learned visual localization for ROS 2",
     license="Apache-2.0",
-    tests_require=["pytest"],
     python_requires=">=3.10",
     entry_points={
         "console_scripts": [

@@ -31,7 +31,7 @@ def _sample_data_problem() -> tuple[Path, str | None]:
     """The sample folder this run uses, and what is wrong with it (None when every sample is there)."""
     folder = Path(os.environ.get(SAMPLE_DATA_VAR) or DEFAULT_SAMPLE_DATA).resolve()
     if not folder.is_dir():
-        return folder, f"real sample data not found: {folder} is not a folder"
+        return folder, f"real sample data not found: no folder {folder}"
     missing = [name for name in SAMPLES if not (folder / name).is_dir()]
     if missing:
         return folder, f"real sample data incomplete: {folder} has no {', '.join(missing)}"
