@@ -20,6 +20,11 @@ from numpy.typing import NDArray
 __all__ = ["CameraInfoError", "CameraInfoFields", "PinholeCamera", "camera_difference", "warp_to_camera"]
 
 
+# Focal lengths a usable pinhole camera can have, as a share of the image's longer side: 0.05 is a
+# field of view of about 169 degrees, 100 one of about 0.6 degrees.
+FOCAL_RANGE = (0.05, 100.0)
+
+
 class CameraInfoError(ValueError):
     """CameraInfo fields that do not describe a usable pinhole camera; the message says why."""
 
@@ -55,6 +60,15 @@ class PinholeCamera(NamedTuple):
             raise CameraInfoError(f"focal lengths must be > 0, got fx {fx}, fy {fy}")
         if int(width) <= 0 or int(height) <= 0:
             raise CameraInfoError(f"image size {width}x{height} is empty")
+        side = max(int(width), int(height))
+        low, high = (share * side for share in FOCAL_RANGE)
+        if not (low <= fx <= high and low <= fy <= high):
+            raise CameraInfoError(
+                f"focal lengths fx {fx:g}, fy {fy:g} are outside [{low:g}, {high:g}] px "
+                f"({FOCAL_RANGE[0]:g} to {FOCAL_RANGE[1]:g} x the image's longer side {side})"
+            )
+        if not (0.0 <= cx <= int(width) and 0.0 <= cy <= int(height)):
+            raise CameraInfoError(f"principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image")
         return cls(fx, fy, cx, cy, int(width), int(height))
 
     @classmethod

@@ -237,7 +237,7 @@ def bag_camera(bag: Path, image_topic: str, training: PinholeCamera | None) -> B
     contract = CameraContract()
     info = bags.first_camera_info(bag, image_topic)
     if info is not None:
-        problem = contract.update(info[0])
+        problem = contract.update(info[0], training)
         if problem:
             raise NeuroLocError(f"{bag}: {bags.camera_info_topic(image_topic)}: {problem}")
     return BagCamera(contract, training)

@@ -1,6 +1,7 @@
 """The camera contract: the training camera in the model file, camera_info checked and adapted to it."""
 
 import math
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -42,13 +43,29 @@ def test_a_pure_resolution_change_is_no_difference_and_another_lens_is():
         ([math.nan, 0, 80, 0, 146, 60, 0, 0, 1], (160, 120), "not finite"),
         ([146.0, 0, 80, 0, 146, 60, 0, 0], (160, 120), "not 9"),
         ([146.0, 0, 80, 0, 146, 60, 0, 0, 1], (0, 120), "empty"),
+        ([146.0, 0, 1e6, 0, 146, 60, 0, 0, 1], (160, 120), "principal point (1e+06, 60) lies outside"),
+        ([146.0, 0, 80, 0, 146, -1e5, 0, 0, 1], (160, 120), "principal point (80, -100000) lies outside"),
+        ([1e-300, 0, 80, 0, 1e-300, 60, 0, 0, 1], (160, 120), "fx 1e-300, fy 1e-300 are outside"),
+        ([146.0, 0, 80, 0, 1e5, 60, 0, 0, 1], (160, 120), "are outside [8, 16000] px"),
     ],
 )
 def test_unusable_camera_info_is_refused_with_the_reason(k, size, message):
-    with pytest.raises(CameraInfoError, match=message):
+    with pytest.raises(CameraInfoError, match=re.escape(message)):
         PinholeCamera.from_k(k, *size)
     contract = CameraContract()
     assert message in contract.update(SimpleNamespace(k=k, width=size[0], height=size[1]))
+
+
+def test_camera_info_whose_warp_moves_the_corners_beyond_the_image_is_ignored():
+    training = PinholeCamera(146.25, 146.25, 80.0, 60.0, 160, 120)
+    contract = CameraContract()
+    assert contract.update(camera_info(LIVE), training) == ""
+    wide = camera_info(PinholeCamera(20.0, 20.0, 92.0, 64.0, 184, 128))  # a usable camera, far from training
+    problem = contract.update(wide, training)
+    assert "would move the image's corners by 450% of its width, beyond the image" in problem
+    rgb = np.zeros((LIVE.height, LIVE.width, 3), np.uint8)
+    _, verdict = contract.apply(rgb, training, adapt=True, tolerance=0.01)
+    assert verdict.status.startswith("adapted")  # LIVE is kept
 
 
 def test_the_demo_model_records_its_training_camera():
@@ -116,6 +133,10 @@ def test_the_node_adapts_to_camera_info_counts_bad_ones_and_reports_a_mismatch(r
         for bad in (
             CameraInfo(width=LIVE.width, height=LIVE.height, k=[0.0] * 9),
             camera_info(LIVE._replace(width=640, height=480)),
+            camera_info(LIVE._replace(cx=1e6)),  # issue 19: absurd intrinsics, each counted and ignored
+            camera_info(LIVE._replace(fx=1e-300, fy=1e-300)),
+            camera_info(LIVE._replace(cy=-1e5)),
+            camera_info(LIVE._replace(fx=20.0, fy=20.0)),  # the warp would move the corners off the image
         ):
             count = int(probe.latest()["camera_info_rejected"])
             info.publish(bad)

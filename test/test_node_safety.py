@@ -3,6 +3,7 @@ relocalization into amcl, rate limits, lifecycle misuse, shutdown, unknown param
 
 import signal
 import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -12,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 import rclpy
+from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from lifecycle_msgs.msg import Transition
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -364,3 +366,140 @@ def test_online_memory_on_a_frozen_file_is_refused_live_and_it_keeps_serving(nod
         probe.pose_for(image_msg(scene(40)))
     finally:
         assert probe.set(model_path=str(tiny_model))[0].successful
+
+
+# --- issue 19: rates, the worker, stamps, concurrent relocalization --------------------------------
+
+TIMEOUT = 30.0
+
+
+def test_a_rate_whose_period_no_timer_can_wait_is_refused_in_one_line(node):
+    probe = node
+    for value in (1e-12, 5e-324, 1e-4):
+        result = probe.set(max_rate_hz=value)[0]
+        assert not result.successful, value
+        assert "max_rate_hz" in result.reason
+        assert "at least 0.001 Hz" in result.reason
+        assert "\n" not in result.reason
+    assert probe.get("max_rate_hz") == 0.0
+    assert probe.set(max_rate_hz=1e-3)[0].successful  # the slowest: 1000 s between frames
+    probe.pose_for(image_msg(scene(60)))
+    assert probe.set(max_rate_hz=0.0)[0].successful
+    probe.pose_for(image_msg(scene(61)))
+    report = probe.diag(lambda d: d["level"] == DiagnosticStatus.OK, "an OK report")
+    assert report["worker_restarts"] == "0"
+
+
+# The node with a worker whose first rate-limit pause fails as a 1e-12 Hz rate made it fail.
+FAULTY_WORKER = """
+import sys
+from neuroloc_ros.node import neuroloc_node, slot
+original, calls = slot.FrameSlot.pause_until, []
+def pause_until(self, deadline):
+    calls.append(1)
+    if len(calls) == 1:
+        raise OverflowError("timestamp out of range for platform time_t")
+    return original(self, deadline)
+slot.FrameSlot.pause_until = pause_until
+sys.exit(neuroloc_node.main(sys.argv))
+"""
+
+
+def test_a_worker_that_stops_is_reported_as_error_and_restarted(ros_domain, tiny_model):
+    from neuroloc_ros.ros_client import NodeProcess
+
+    command = [sys.executable, "-c", FAULTY_WORKER, "--ros-args", "-p", f"model_path:={tiny_model}"]
+    proc = NodeProcess([*command, "-p", "image_qos:=reliable", "-p", "max_jump_m:=0.0"])
+    probe = Probe(ros_domain)
+    try:
+        probe.wait_active()
+        probe.pose_for(image_msg(scene(62)))  # served; the pause after it fails
+        report = probe.diag(lambda d: d["level"] == DiagnosticStatus.ERROR, "the ERROR report")
+        assert "worker" in report["last_error"]
+        assert "timestamp out of range" in report["last_error"]
+        assert int(report["worker_restarts"]) >= 1
+        probe.pose_for(image_msg(scene(63)))  # the restarted worker serves
+        assert proc.returncode is None
+    finally:
+        probe.close()
+        output = stop_node(proc)
+    assert "Traceback" not in output
+    assert "the inference worker stopped (timestamp out of range" in output
+
+
+def gated_at(probe: Probe, msg: Image, sec: int, nanosec: int) -> bool:
+    """Publish `msg` stamped (sec, nanosec) until its pose arrives: True on ~/pose_rejected."""
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    key = (sec, nanosec)
+    with probe.lock:  # an earlier frame of the same stamp
+        probe.poses.pop(key, None)
+        probe.rejected.pop(key, None)
+    for _ in range(int(TIMEOUT)):
+        probe.raw.publish(msg)
+        try:
+            wait_until(lambda: key in probe.poses or key in probe.rejected, timeout=1.0)
+            return key in probe.rejected
+        except AssertionError:
+            continue
+    raise AssertionError(f"no pose for the image stamped {key}")
+
+
+def test_a_frame_not_newer_than_the_anchor_is_rejected_as_stale_and_never_anchors(node, tiny_model):
+    probe = node
+    a, b, distance = two_far_scenes(Localizer(tiny_model))
+    anchor_sec, _ = probe.stamp()
+    assert not gated_at(probe, image_msg(a), anchor_sec, 0)  # gate off: accepted, the anchor
+    before = probe.latest()
+    # 1 s later b is too far (0.25 d + 0.25 d/s x 1 s); |dt| would let it through from 1970 (or 100 s back).
+    assert probe.set(max_jump_m=distance / 4, max_speed_mps=distance / 4)[0].successful
+    try:
+        assert gated_at(probe, image_msg(b), *probe.stamp())
+        assert gated_at(probe, image_msg(b), 0, 1)  # 1970
+        assert gated_at(probe, image_msg(b), anchor_sec - 1, 0)
+        assert gated_at(probe, image_msg(b), anchor_sec, 0)  # the anchor's own stamp
+        report = probe.diag(lambda d: int(d.get("gated_stale", 0)) >= 3, "the stale count")
+        assert int(report["gated_stale"]) - int(before.get("gated_stale", 0)) >= 3
+        assert "is not newer than the last accepted pose's" in report["last_gated"]
+        assert not gated_at(probe, image_msg(a), *probe.stamp())  # the anchor is still a's
+    finally:
+        assert probe.set(max_speed_mps=1.0)[0].successful
+
+
+@pytest.mark.parametrize(("sec", "nanosec"), [(-5, 0), (7, 4_000_000_000)])
+def test_an_invalid_stamp_is_rejected_at_the_input_and_counted(node, sec, nanosec):
+    probe = node
+    count = int(probe.latest()["rejected"])
+    msg = image_msg(scene(64))
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    probe.raw.publish(msg)
+    report = probe.diag(lambda d: int(d["rejected"]) > count, "the rejection")
+    assert f"header stamp sec {sec} nanosec {nanosec} is invalid" in report["last_error"]
+    probe.pose_for(image_msg(scene(64)))  # a valid stamp is served
+    assert (sec, nanosec) not in probe.poses
+    assert (sec, nanosec) not in probe.rejected
+
+
+def test_concurrent_relocalize_calls_are_answered_at_once_while_one_runs(node):
+    from std_srvs.srv import Trigger
+
+    probe = node
+    assert probe.set(relocalize_timeout_s=5.0)[0].successful  # no frames come: the first waits 5 s
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)  # room for 50 answers at once
+    client = probe.node.create_client(Trigger, "/neuroloc/relocalize", qos_profile=qos)
+    try:
+        assert client.wait_for_service(timeout_sec=TIMEOUT)
+        answered: dict[int, float] = {}
+        futures = [client.call_async(Trigger.Request()) for _ in range(50)]
+        for i, future in enumerate(futures):
+            future.add_done_callback(lambda _f, i=i: answered.setdefault(i, time.monotonic()))
+        wait_until(lambda: len(answered) == len(futures), timeout=TIMEOUT, what="50 answers")
+    finally:
+        probe.node.destroy_client(client)
+        assert probe.set(relocalize_timeout_s=10.0)[0].successful
+    messages = [future.result().message for future in futures]
+    busy = [
+        i for i, text in enumerate(messages) if text == "not relocalized: a relocalization is already running"
+    ]
+    (waited,) = set(range(len(futures))) - set(busy)
+    assert "frames were served within 5.0 s" in messages[waited]
+    assert max(answered[i] for i in busy) < answered[waited]

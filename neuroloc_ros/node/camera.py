@@ -2,7 +2,9 @@
 
 The node keeps the newest usable CameraInfo; each frame is then passed as it is (intrinsics within
 `intrinsics_tolerance`, or no camera to compare), warped to the training camera
-(`adapt_intrinsics`), or passed with an ERROR status. Shared by the node and the bag tools.
+(`adapt_intrinsics`), or passed with an ERROR status. A CameraInfo whose warp to the training camera
+would move a corner of the image by more than the image's width (MAX_CORNER_SHIFT) is ignored like
+one that describes no camera. Shared by the node and the bag tools.
 """
 
 from __future__ import annotations
@@ -22,13 +24,23 @@ from msg_adapters.camera import (
     warp_to_camera,
 )
 
-__all__ = ["CameraContract", "CameraVerdict"]
+__all__ = ["MAX_CORNER_SHIFT", "CameraContract", "CameraVerdict"]
+
+# The largest warp used: a corner of the image moved by the image's width lands beyond the image.
+MAX_CORNER_SHIFT = 1.0
 
 
 @functools.lru_cache(maxsize=8)
 def _difference(live: PinholeCamera, training: PinholeCamera) -> float:
     """camera_difference, once per pair of cameras rather than once per frame."""
     return camera_difference(live, training)
+
+
+def _too_far(difference: float) -> str:
+    return (
+        f"the warp to the training camera would move the image's corners by {difference:.0%} of its "
+        f"width, beyond the image (at most {MAX_CORNER_SHIFT:.0%})"
+    )
 
 
 class CameraVerdict(NamedTuple):
@@ -46,12 +58,14 @@ class CameraContract:
         self._live: PinholeCamera | None = None
         self._image_size: tuple[int, int] | None = None
 
-    def update(self, msg: CameraInfoFields) -> str:
+    def update(self, msg: CameraInfoFields, training: PinholeCamera | None = None) -> str:
         """Take a CameraInfo; "" when kept, else why it was ignored (the old one stays)."""
         try:
             camera = PinholeCamera.from_info(msg)
         except CameraInfoError as exc:
             return str(exc)
+        if training is not None and (difference := _difference(camera, training)) > MAX_CORNER_SHIFT:
+            return _too_far(difference)
         with self._lock:
             if self._image_size is not None and self._image_size != (camera.width, camera.height):
                 w, h = self._image_size
@@ -75,6 +89,8 @@ class CameraContract:
             problem = f"camera_info {live.width}x{live.height} does not match the image {width}x{height}"
             return rgb, CameraVerdict(problem, error=True)
         difference = _difference(live, training)
+        if difference > MAX_CORNER_SHIFT:  # kept before a model swap brought another training camera
+            return rgb, CameraVerdict(_too_far(difference), error=True)
         if difference <= tolerance:
             return rgb, CameraVerdict(f"matches the training camera ({difference:.1%} of the width)")
         if adapt:

@@ -3,9 +3,12 @@
 A frame is rejected when its confidence is below `min_confidence` (models with a calibrated
 uncertainty only), or when it lies further from the last accepted pose than the robot can have
 moved since: `max_jump_m + max_speed_mps * dt` metres, `max_jump_deg + max_turn_dps * dt` degrees,
-with dt the time between the two frames' stamps. The allowance grows while frames are rejected, so
-the gate lets the pose go after a wrong anchor once enough time has passed; `Gate.reset` (after a
-relocalization) drops the anchor at once. The node, bag-eval and replay share this one gate.
+with dt the time between the two frames' stamps. Frames are ordered by stamp: one stamped before
+1970 is rejected, and one not newer than the last accepted pose (`stale`) is rejected while a
+motion check is on (served while both are off); neither ever becomes the anchor. The allowance
+grows while frames are rejected, so the gate lets the pose go after a wrong anchor once enough time
+has passed; `Gate.reset` (after a relocalization) drops the anchor at once. The node, bag-eval and
+replay share this one gate.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ class GateSettings(NamedTuple):
 
 
 class Verdict(NamedTuple):
-    """The gate's answer for one frame: the failed check (confidence, jump, turn, stamp) and why."""
+    """The gate's answer for one frame: the failed check (confidence, stamp, stale, jump, turn) and why."""
 
     accepted: bool
     check: str = ""
@@ -63,11 +66,20 @@ class Gate:
                 "confidence",
                 f"confidence {confidence:.2f} < min_confidence {settings.min_confidence:.2f}",
             )
-        if not math.isfinite(stamp_s):
-            return Verdict(False, "stamp", f"stamp {stamp_s} is not finite")
+        if not (math.isfinite(stamp_s) and stamp_s >= 0.0):
+            return Verdict(False, "stamp", f"stamp {stamp_s} s is not a time (not finite or before 1970)")
         if self._anchor is not None:
             anchor_stamp, anchor_position, anchor_wxyz = self._anchor
-            dt = abs(stamp_s - anchor_stamp)
+            dt = stamp_s - anchor_stamp
+            if dt <= 0.0:
+                if settings.max_jump_m > 0.0 or settings.max_jump_deg > 0.0:
+                    return Verdict(
+                        False,
+                        "stale",
+                        f"stamp {stamp_s:.9f} s is not newer than the last accepted pose's "
+                        f"{anchor_stamp:.9f} s",
+                    )
+                return Verdict(True)  # no motion check is on: served, but the anchor stays the newest
             allowed_m = settings.max_jump_m + settings.max_speed_mps * dt
             jump_m = float(np.linalg.norm(np.asarray(position) - anchor_position))
             if settings.max_jump_m > 0.0 and jump_m > allowed_m:

@@ -29,6 +29,7 @@ __all__ = [
     "pose_msg",
     "pose_with_covariance_msg",
     "robot_pose",
+    "stamp_problem",
     "stamp_seconds",
 ]
 
@@ -60,6 +61,13 @@ def output_constants(settings: NodeSettings, model: ServingModel) -> OutputConst
 def stamp_seconds(stamp: Time) -> float:
     """A header stamp in seconds."""
     return stamp.sec + 1e-9 * stamp.nanosec
+
+
+def stamp_problem(stamp: Time) -> str:
+    """Why a header stamp is not a valid time (negative, or nanosec >= 1e9), or ""."""
+    if stamp.sec < 0 or not 0 <= stamp.nanosec < 1_000_000_000:
+        return f"header stamp sec {stamp.sec} nanosec {stamp.nanosec} is invalid (negative or nanosec >= 1e9)"
+    return ""
 
 
 def robot_pose(prediction: Prediction, const: OutputConstants) -> tuple[np.ndarray, np.ndarray]:
@@ -127,12 +135,15 @@ def diagnostic_status(  # noqa: PLR0917 (the status's parts, in DiagnosticStatus
 ) -> DiagnosticStatus:
     """The node's one status.
 
-    ERROR without a model, while every frame fails, or while the camera does not fit the model;
-    WARN when not active.
+    ERROR without a model, after the inference worker stopped (it is restarted), while every frame
+    fails, or while the camera does not fit the model; WARN when not active.
     """
     status = DiagnosticStatus(name=name, hardware_id=hardware_id)
     if not loaded:
         status.level, status.message = DiagnosticStatus.ERROR, f"no model loaded ({state})"
+    elif snap.window_worker_restarts:
+        status.level = DiagnosticStatus.ERROR
+        status.message = f"the inference worker stopped and was restarted ({snap.worker_restarts} so far)"
     elif snap.window_failed and not snap.window_served:
         status.level, status.message = DiagnosticStatus.ERROR, f"every frame fails: {snap.last_error}"
     elif camera is not None and camera.error:
@@ -152,6 +163,7 @@ def diagnostic_status(  # noqa: PLR0917 (the status's parts, in DiagnosticStatus
         "failed": snap.failed,
         "gated": snap.gated,
         "camera_info_rejected": snap.camera_info_rejected,
+        "worker_restarts": snap.worker_restarts,
         "camera": camera.status if camera is not None else "no frame yet",
         "latency_mean_ms": f"{snap.latency_mean_ms:.2f}",
         "latency_max_ms": f"{snap.latency_max_ms:.2f}",

@@ -21,7 +21,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from lifecycle_msgs.srv import ChangeState
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -57,12 +57,14 @@ __all__ = ["NeuroLocNode", "main"]
 NODE_NAME = "neuroloc"
 WARN_THROTTLE_S = 5.0
 SHUTDOWN_GRACE_S = 2.0
+WORKER_RESTART_S = 0.2
 IMAGE_QOS_PROFILES = {
     "sensor_data": QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
     "reliable": QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE),
     "system_default": qos_profile_system_default,
 }
 POSE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+RELOCALIZE_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 CAMERA_INFO_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 LATCHED_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
@@ -108,13 +110,21 @@ class NeuroLocNode(LifecycleNode):
         self._camera_verdict: CameraVerdict | None = None
         self._camera_info_subscription: Any = None
         self._worker: threading.Thread | None = None
+        self._worker_lock = threading.Lock()
         self._subscription: Any = None
         self._outputs: dict[str, Any] = {}
         self._constants: tuple[NodeSettings, ServingModel, messages.OutputConstants] | None = None
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._publish_diagnostics)
+        # Reentrant: while one relocalization waits for its frames, another call is answered at once
+        # ("a relocalization is already running") instead of queueing behind it; the deeper queue
+        # keeps a burst of calls from overwriting each other before they are taken.
         self.create_service(
-            Trigger, "~/relocalize", self._on_relocalize, callback_group=MutuallyExclusiveCallbackGroup()
+            Trigger,
+            "~/relocalize",
+            self._on_relocalize,
+            qos_profile=RELOCALIZE_QOS,
+            callback_group=ReentrantCallbackGroup(),
         )
         self._guard_transitions()
 
@@ -204,8 +214,7 @@ class NeuroLocNode(LifecycleNode):
         result = super().on_activate(state)
         self._slot, self._collector = FrameSlot(), FrameCollector()
         self._gate.reset()
-        self._worker = threading.Thread(target=self._work, args=(self._slot,), name="neuroloc-worker")
-        self._worker.start()
+        self._start_worker()
         self._subscribe()
         if self.settings.initial_pose_on_start:
             threading.Thread(target=self._initial_pose, name="neuroloc-initial-pose", daemon=True).start()
@@ -240,9 +249,23 @@ class NeuroLocNode(LifecycleNode):
         self._subscription = self._camera_info_subscription = None
         self._collector.close()
         self._slot.close()
-        if self._worker is not None:
-            self._worker.join()
-            self._worker = None
+        with self._worker_lock:
+            if self._worker is not None:
+                self._worker.join()
+                self._worker = None
+
+    def _start_worker(self) -> None:
+        with self._worker_lock:
+            self._worker = threading.Thread(target=self._work, args=(self._slot,), name="neuroloc-worker")
+            self._worker.start()
+
+    def _check_worker(self) -> None:
+        """Start the worker again if it ended while the node serves (never silently: it is counted)."""
+        worker = self._worker
+        if worker is not None and not worker.is_alive() and not self._slot.closed:
+            self.stats.worker_restarted("its thread ended")
+            self.get_logger().error("the inference worker thread ended; restarting it")
+            self._start_worker()
 
     def _announce(self, model: ServingModel, what: str) -> None:
         self.get_logger().info(f"{what}: {model.path} (sha256 {model.localizer.sha256[:12]})")
@@ -274,10 +297,17 @@ class NeuroLocNode(LifecycleNode):
         )
 
     def _on_image(self, msg: Image | CompressedImage) -> None:
+        problem = messages.stamp_problem(msg.header.stamp)
+        if problem:
+            self.stats.received(False)
+            self.stats.rejected(problem)
+            self.get_logger().warning(f"rejected image: {problem}", throttle_duration_sec=WARN_THROTTLE_S)
+            return
         self.stats.received(self._slot.put(msg))
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        problem = self._camera.update(msg)
+        model = self._model
+        problem = self._camera.update(msg, model.camera if model is not None else None)
         if problem:
             self.stats.camera_info_rejected(problem)
             self.get_logger().warning(
@@ -285,7 +315,17 @@ class NeuroLocNode(LifecycleNode):
             )
 
     def _work(self, slot: FrameSlot[Image | CompressedImage]) -> None:
-        """Worker loop: newest frame -> RGB -> model -> gate -> outputs, at most max_rate_hz."""
+        """The worker: `_work_loop` until `slot` closes, started again after any error outside a frame."""
+        while not slot.closed:
+            try:
+                self._work_loop(slot)
+            except Exception as exc:
+                self.stats.worker_restarted(first_line(exc))
+                self.get_logger().error(f"the inference worker stopped ({first_line(exc)}); restarting it")
+                time.sleep(WORKER_RESTART_S)
+
+    def _work_loop(self, slot: FrameSlot[Image | CompressedImage]) -> None:
+        """Newest frame -> RGB -> model -> gate -> outputs, at most max_rate_hz."""
         threads = 0
         while not slot.closed:
             msg = slot.take(timeout=0.5)
@@ -358,6 +398,7 @@ class NeuroLocNode(LifecycleNode):
         self.stats.served(time.monotonic() - started)
 
     def _publish_diagnostics(self) -> None:
+        self._check_worker()
         model = self._model
         status = messages.diagnostic_status(
             f"{self.get_name()}: localizer",

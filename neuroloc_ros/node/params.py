@@ -18,6 +18,7 @@ from neuroloc_ros.resources import bundled
 __all__ = [
     "DEFAULT_INTRINSICS_TOLERANCE",
     "FALLBACK_COVARIANCE_DIAGONAL",
+    "MIN_RATE_HZ",
     "MODEL_COVARIANCE",
     "MODEL_PARAMETERS",
     "SUBSCRIPTION_PARAMETERS",
@@ -36,11 +37,11 @@ IDENTITY_EXTRINSIC = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 # pose_covariance_diagonal's value for "the model's covariance": the per-frame one of a calibrated
 # model file, else its validation RMS errors squared, else FALLBACK_COVARIANCE_DIAGONAL.
 MODEL_COVARIANCE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-# 1 m standard deviation per axis, 0.3 rad (about 17 deg) per axis.
-FALLBACK_COVARIANCE_DIAGONAL = (1.0, 1.0, 1.0, 0.09, 0.09, 0.09)
 
 # The default intrinsics_tolerance: 1 % of the image width.
 DEFAULT_INTRINSICS_TOLERANCE = 0.01
+# The lowest max_rate_hz other than 0 (no limit): a period of 1000 s, which any timer can wait.
+MIN_RATE_HZ = 1e-3
 
 # Parameters whose change means loading (and test-running) a model before it is swapped in.
 MODEL_PARAMETERS = frozenset({"model_path", "device", "num_threads"})
@@ -96,7 +97,12 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
             "6 variances (x y z roll pitch yaw, all > 0) for ~/pose_with_covariance; all six 0.0 = "
             "the model's covariance (per frame when calibrated, else the validation RMS errors squared)",
         ),
-        ParameterSpec("max_rate_hz", 0.0, "highest inference rate (0 = as fast as it can)", (0.0, 1000.0)),
+        ParameterSpec(
+            "max_rate_hz",
+            0.0,
+            f"highest inference rate (0 = as fast as it can, else at least {MIN_RATE_HZ:g} Hz)",
+            (0.0, 1000.0),
+        ),
         ParameterSpec("online_memory", False, "let the Hebbian memory keep learning from served frames"),
         ParameterSpec("publish_grid", True, "publish ~/grid_cell and ~/grid_index"),
         ParameterSpec(
@@ -251,6 +257,11 @@ class NodeSettings:
             )
         ranged = {spec.name: spec.value_range for spec in parameter_specs() if spec.value_range}
         numbers = {name: _in_range(name, values[name], *span) for name, span in ranged.items()}
+        if 0.0 < numbers["max_rate_hz"] < MIN_RATE_HZ:
+            raise ValueError(
+                f"max_rate_hz {values['max_rate_hz']} is neither 0 (no limit) nor at least "
+                f"{MIN_RATE_HZ:g} Hz (a period a timer can wait)"
+            )
         return cls(
             model_path=values["model_path"],
             device=_choice("device", values["device"], DEVICES),
@@ -303,12 +314,4 @@ def covariance_diagonal(settings: NodeSettings, metadata: dict[str, Any]) -> tup
     """Variances for ~/pose_with_covariance: the parameter, else validation RMSE^2, else the fallback."""
     if not settings.uses_model_covariance:
         return settings.pose_covariance_diagonal
-    validation = metadata.get("validation") or {}
-    try:
-        rmse = [*validation["position_rmse_m"], *validation["orientation_rmse_rad"]]
-        variances = tuple(float(v) ** 2 for v in rmse)
-    except (KeyError, TypeError, ValueError):
-        return FALLBACK_COVARIANCE_DIAGONAL
-    if len(variances) != 6 or not all(math.isfinite(v) and v > 0 for v in variances):
-        return FALLBACK_COVARIANCE_DIAGONAL
-    return variances
+    return validation_variances(metadata)

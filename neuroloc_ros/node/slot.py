@@ -10,6 +10,8 @@ from typing import Generic, TypeVar
 __all__ = ["FrameSlot"]
 
 T = TypeVar("T")
+# The longest single wait: a deadline further away is waited for in steps (no timeout overflows).
+MAX_WAIT_S = 60.0
 
 
 class FrameSlot(Generic[T]):
@@ -46,7 +48,7 @@ class FrameSlot(Generic[T]):
                 remaining = deadline() - time.monotonic()
                 if remaining <= 0.0:
                     return
-                self._cond.wait(remaining)
+                self._cond.wait(min(remaining, MAX_WAIT_S))
 
     def wake(self) -> None:
         """Make a pausing worker look at its deadline again (the rate changed)."""

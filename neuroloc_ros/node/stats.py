@@ -21,12 +21,14 @@ class StatsSnapshot:
     failed: int
     gated: int
     camera_info_rejected: int
+    worker_restarts: int
     input_rate_hz: float
     output_rate_hz: float
     latency_mean_ms: float
     latency_max_ms: float
     window_served: int
     window_failed: int
+    window_worker_restarts: int
     last_error: str
     last_gated: str
     gated_by: dict[str, int] = field(default_factory=dict)
@@ -45,11 +47,13 @@ class NodeStats:
             "failed": 0,
             "gated": 0,
             "camera_info_rejected": 0,
+            "worker_restarts": 0,
         }
         self._gated_by: Counter[str] = Counter()
         self._window_start = time.monotonic()
         self._window_received = 0
         self._window_failed = 0
+        self._window_worker_restarts = 0
         self._window_latencies: list[float] = []
         self.last_error = ""
         self.last_gated = ""
@@ -94,6 +98,13 @@ class NodeStats:
             self._window_failed += 1
             self.last_error = f"inference failed: {reason}"
 
+    def worker_restarted(self, reason: str) -> None:
+        """The inference worker stopped on an error outside any frame and was started again."""
+        with self._lock:
+            self._totals["worker_restarts"] += 1
+            self._window_worker_restarts += 1
+            self.last_error = f"inference worker stopped ({reason}); restarted"
+
     def snapshot(self) -> StatsSnapshot:
         """Totals, and rates and latency since the previous snapshot (which starts a new window)."""
         now = time.monotonic()
@@ -108,10 +119,11 @@ class NodeStats:
                 latency_max_ms=1000.0 * max(latencies, default=0.0),
                 window_served=len(latencies),
                 window_failed=self._window_failed,
+                window_worker_restarts=self._window_worker_restarts,
                 last_error=self.last_error,
                 last_gated=self.last_gated,
                 gated_by=dict(self._gated_by),
             )
             self._window_start, self._window_received, self._window_latencies = now, 0, []
-            self._window_failed = 0
+            self._window_failed = self._window_worker_restarts = 0
         return snap
