@@ -37,6 +37,8 @@ IDENTITY_EXTRINSIC = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 # pose_covariance_diagonal's value for "the model's covariance": the per-frame one of a calibrated
 # model file, else its validation RMS errors squared, else FALLBACK_COVARIANCE_DIAGONAL.
 MODEL_COVARIANCE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+# 1 m standard deviation per axis, 0.3 rad (about 17 deg) per axis.
+FALLBACK_COVARIANCE_DIAGONAL = (1.0, 1.0, 1.0, 0.09, 0.09, 0.09)
 
 # The default intrinsics_tolerance: 1 % of the image width.
 DEFAULT_INTRINSICS_TOLERANCE = 0.01
@@ -314,4 +316,12 @@ def covariance_diagonal(settings: NodeSettings, metadata: dict[str, Any]) -> tup
     """Variances for ~/pose_with_covariance: the parameter, else validation RMSE^2, else the fallback."""
     if not settings.uses_model_covariance:
         return settings.pose_covariance_diagonal
-    return validation_variances(metadata)
+    validation = metadata.get("validation") or {}
+    try:
+        rmse = [*validation["position_rmse_m"], *validation["orientation_rmse_rad"]]
+        variances = tuple(float(v) ** 2 for v in rmse)
+    except (KeyError, TypeError, ValueError):
+        return FALLBACK_COVARIANCE_DIAGONAL
+    if len(variances) != 6 or not all(math.isfinite(v) and v > 0 for v in variances):
+        return FALLBACK_COVARIANCE_DIAGONAL
+    return variances
