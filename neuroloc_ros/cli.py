@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "neuroloc_ros.synth.cli",
     "neuroloc_ros.training.cli",
     "neuroloc_ros.evaluation.cli",
+    "neuroloc_ros.sitemap.cli",
     "neuroloc_ros.saliency",
     "neuroloc_ros.bench",
     "neuroloc_ros.bag_eval",
@@ -87,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         print(f"neuroloc: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C: one line (what was kept, when the command says)
+        print(f"neuroloc: {exc or 'interrupted'}", file=sys.stderr)
         return 130
 
 

@@ -1,5 +1,6 @@
 """The one dataset interface every format loader implements: frames with poses, images on demand."""
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -101,6 +102,17 @@ class PoseDataset:
         for frame in self.frames:
             counts[frame.sequence] = counts.get(frame.sequence, 0) + 1
         return counts
+
+    def tail_split(self, fraction: float) -> tuple[list[int], list[int]]:
+        """(head, tail) frame indices: the tail is the last `fraction` of each sequence (1 frame or more)."""
+        head: list[int] = []
+        tail: list[int] = []
+        for seq in self.sequences():
+            members = [i for i, f in enumerate(self.frames) if f.sequence == seq]
+            cut = len(members) - max(1, math.ceil(fraction * len(members)))
+            head += members[:cut]
+            tail += members[cut:]
+        return head, tail
 
     def camera(self) -> PinholeCamera | None:
         """The camera of the images, or None when no frame has a K.

@@ -10,14 +10,12 @@ from __future__ import annotations
 
 import sys
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from msg_adapters.pose import canonical
 from neuroloc_ros.data import PoseDataset
-
-THUMBNAIL = (32, 24)
+from neuroloc_ros.sitemap.thumbnails import thumbnail
 
 
 def mean_orientation(orientations: np.ndarray) -> np.ndarray:
@@ -30,15 +28,6 @@ def mean_orientation(orientations: np.ndarray) -> np.ndarray:
 def mean_pose(positions: np.ndarray, orientations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(mean position (3,), mean orientation (4,)) of training poses."""
     return positions.mean(axis=0), mean_orientation(orientations)
-
-
-def thumbnail(rgb: np.ndarray) -> np.ndarray:
-    """A 32 x 24 grey thumbnail of an RGB image, flattened, zero mean and unit norm (float32)."""
-    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    small = cv2.resize(grey, THUMBNAIL, interpolation=cv2.INTER_AREA).astype(np.float32).reshape(-1)
-    small -= small.mean()
-    norm = float(np.linalg.norm(small))
-    return small / norm if norm > 0 else small
 
 
 def thumbnails(dataset: PoseDataset, progress: bool = True) -> np.ndarray:

@@ -26,6 +26,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also evaluate the mean training pose and nearest-neighbour retrieval (reads the train split)",
     )
+    parser.add_argument(
+        "--map",
+        type=Path,
+        metavar="SITE.map",
+        help="refine every frame against this site map (neuroloc map build); NeuroLoc alone becomes a row",
+    )
     parser.add_argument("--batch-size", type=int, default=16, metavar="N", help="%(default)s")
     parser.add_argument("--device", default="cpu", help="torch device (%(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -62,8 +68,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         device=args.device,
         progress=not args.quiet,
+        site_map=args.map,
     )
-    method = f"NeuroLoc ({result.meta['variant']})"
+    method = f"NeuroLoc ({result.meta['variant']})" + (" + site map" if args.map else "")
     write_report(
         args.out,
         result.model,

@@ -17,13 +17,17 @@ from tqdm import tqdm
 
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.evaluation.baselines import Retrieval, mean_pose, thumbnail, thumbnails
+from neuroloc_ros.evaluation.baselines import Retrieval, mean_pose, thumbnails
 from neuroloc_ros.evaluation.metrics import FrameResults
 from neuroloc_ros.gridspec import GridSpec
-from neuroloc_ros.inference import Localizer, NonFiniteOutputError, uncertainty_columns
+from neuroloc_ros.modelfile.localizer import Localizer, NonFiniteOutputError, Prediction, uncertainty_columns
+from neuroloc_ros.sitemap.localize import RefineOptions
+from neuroloc_ros.sitemap.pipeline import RefinedLocalizer, refinement_columns, refinement_summary
+from neuroloc_ros.sitemap.thumbnails import thumbnail
 
 MEAN_POSE = "mean pose"
 RETRIEVAL = "retrieval"
+NEUROLOC_ALONE = "NeuroLoc alone"
 
 
 @dataclass
@@ -66,9 +70,22 @@ def evaluate(
     batch_size: int = 16,
     device: str = "cpu",
     progress: bool = True,
+    site_map: Path | None = None,
+    refine_options: RefineOptions | None = None,
 ) -> Evaluation:
-    """Predict every frame of `test_set`; with `train_set`, also run both baselines."""
+    """Predict every frame of `test_set`; with `train_set`, also run both baselines.
+
+    With `site_map` every frame is refined against it (one frame at a time, as the node runs): the
+    model's frames are then the published ones (refined, or NeuroLoc's where refinement fell back),
+    and NeuroLoc's own poses are the baseline NEUROLOC_ALONE.
+    """
     localizer = Localizer(model, device=device)
+    if site_map is not None:
+        refined = RefinedLocalizer(localizer, site_map, refine_options)
+        try:
+            return _evaluate_refined(refined, test_set, train_set, progress)
+        finally:
+            refined.close()
     grid = localizer.grid
     n = len(test_set)
     position, orientation = np.zeros((n, 3)), np.zeros((n, 4))
@@ -102,24 +119,108 @@ def evaluate(
         bar.update(len(images))
         start = stop
     bar.close()
-    meta = {
+    meta = _meta(localizer, test_set)
+    baselines = _baselines(test_set, train_set, grid, queries, progress=progress, meta=meta)
+    model = _results(test_set, grid, position, orientation, pred_grid, extra=uncertainty)
+    return Evaluation(model, baselines, meta)
+
+
+def _meta(localizer: Localizer, test_set: PoseDataset) -> dict[str, Any]:
+    return {
         **localizer.report_meta(),
         "dataset": {
             "format": test_set.name,
             "root": str(test_set.root),
             "split": test_set.split,
-            "frames": n,
+            "frames": len(test_set),
         },
     }
+
+
+def _baselines(
+    test_set: PoseDataset,
+    train_set: PoseDataset | None,
+    grid: GridSpec,
+    queries: list[np.ndarray],
+    *,
+    progress: bool,
+    meta: dict[str, Any],
+) -> dict[str, FrameResults]:
+    """Mean pose and retrieval on the test frames (none without `train_set`)."""
     baselines: dict[str, FrameResults] = {}
-    if train_set is not None:
-        train_p, train_q = train_set.positions(), train_set.orientations()
-        p, q = mean_pose(train_p, train_q)
-        mean_p, mean_q = np.repeat(p[None], n, axis=0), np.repeat(q[None], n, axis=0)
-        baselines[MEAN_POSE] = _results(test_set, grid, mean_p, mean_q, grid.index(mean_p))
-        retrieval = Retrieval(thumbnails(train_set, progress), train_p, train_q)
-        near_p, near_q = retrieval.query(np.stack(queries))
-        baselines[RETRIEVAL] = _results(test_set, grid, near_p, near_q, grid.index(near_p))
-        meta["train_frames"] = len(train_set)
-    model = _results(test_set, grid, position, orientation, pred_grid, extra=uncertainty)
+    if train_set is None:
+        return baselines
+    n = len(test_set)
+    train_p, train_q = train_set.positions(), train_set.orientations()
+    p, q = mean_pose(train_p, train_q)
+    mean_p, mean_q = np.repeat(p[None], n, axis=0), np.repeat(q[None], n, axis=0)
+    baselines[MEAN_POSE] = _results(test_set, grid, mean_p, mean_q, grid.index(mean_p))
+    retrieval = Retrieval(thumbnails(train_set, progress), train_p, train_q)
+    near_p, near_q = retrieval.query(np.stack(queries))
+    baselines[RETRIEVAL] = _results(test_set, grid, near_p, near_q, grid.index(near_p))
+    meta["train_frames"] = len(train_set)
+    return baselines
+
+
+def _evaluate_refined(
+    refined: RefinedLocalizer, test_set: PoseDataset, train_set: PoseDataset | None, progress: bool
+) -> Evaluation:
+    localizer, n = refined.localizer, len(test_set)
+    grid = localizer.grid
+    alone, out, results, queries = [], [], [], []
+    bar = tqdm(
+        range(n), desc="evaluating (refined)", unit="img", file=sys.stderr, disable=not progress, leave=False
+    )
+    for i in bar:
+        image = test_set.load_image(i)
+        try:
+            located = refined.locate(image)
+        except NonFiniteOutputError:
+            raise NeuroLocError(
+                f"{localizer.path}: non-finite pose for frame {test_set.frames[i].image}; refusing to report"
+            ) from None
+        alone.append(located.neuroloc)
+        out.append(located.published)
+        results.append(located.refinement)
+        if train_set is not None:
+            queries.append(thumbnail(image))
+    meta = _meta(localizer, test_set)
+    meta["site_map"] = {"path": str(refined.map_path), **refined.site_map.describe()}
+    meta["refinement"] = refinement_summary(results)
+    baselines = {
+        NEUROLOC_ALONE: _stacked(test_set, grid, alone),
+        **_baselines(test_set, train_set, grid, queries, progress=progress, meta=meta),
+    }
+    model = _stacked(test_set, grid, out, refinement_columns(results))
     return Evaluation(model, baselines, meta)
+
+
+def _stacked(
+    test_set: PoseDataset,
+    grid: GridSpec,
+    predictions: list[Prediction],
+    extra: dict[str, np.ndarray] | None = None,
+) -> FrameResults:
+    columns: dict[str, np.ndarray] = dict(extra or {})
+    if all(p.covariance is not None and p.confidence is not None for p in predictions):
+        for key, values in uncertainty_columns(_concat(predictions)).items():
+            columns[key] = values
+    joined = _concat(predictions)
+    return _results(
+        test_set, grid, joined.position, joined.orientation_wxyz, joined.grid_index, extra=columns
+    )
+
+
+def _concat(predictions: list[Prediction]) -> Prediction:
+    def cat(name: str) -> np.ndarray | None:
+        values = [getattr(p, name) for p in predictions]
+        return None if any(v is None for v in values) else np.concatenate(values)
+
+    return Prediction(
+        position=np.concatenate([p.position for p in predictions]),
+        orientation_wxyz=np.concatenate([p.orientation_wxyz for p in predictions]),
+        grid_center=np.concatenate([p.grid_center for p in predictions]),
+        grid_index=np.concatenate([p.grid_index for p in predictions]),
+        covariance=cat("covariance"),
+        confidence=cat("confidence"),
+    )

@@ -1,0 +1,226 @@
+"""The site map file: keyframes, 3D points and their descriptors for one model, checked like the model file.
+
+A site map (`.map`) is a zip archive, nothing in it unpickles: `header.json` (format, the sha256 of
+the model file it belongs to, the camera of its keyframe images, the local feature, the
+refinement's covariance calibration, how it was built, the shape and dtype of every array and the
+sha256 of the contents) and one `.npy` entry per array, stored uncompressed so that it loads at
+disk speed. Reading checks every entry's size against the header before reading it (no entry is
+inflated past what the header declares), then the contents hash, then each array's shape.
+
+Arrays, K keyframes, P points, O observations, D descriptor bytes:
+`keyframe_position_K3` (float64, camera-to-world, metres), `keyframe_orientation_K4` (float64,
+w first), `keyframe_thumbnail_KT` (float32, the retrieval thumbnail), `keyframe_grid_K` (int32, the
+model's grid cell of each keyframe), `point_xyz_P3` (float32, metres), `point_descriptor_PD`
+(uint8), `observation_point_O` and `observation_keyframe_O` (int32: which keyframes see a point).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from msg_adapters.camera import CameraInfoError, PinholeCamera
+from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.modelfile.contract import write_atomically
+
+__all__ = ["MAP_FORMAT", "MAP_SUFFIX", "SiteMap", "read_site_map", "write_site_map"]
+
+MAP_FORMAT = "neuroloc_ros/sitemap/1"
+MAP_SUFFIX = ".map"
+HEADER = "header.json"
+MAX_HEADER_BYTES = 1 << 20
+MAX_ARRAY_BYTES = 1 << 30
+ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "keyframe_position_K3": ("float64", ("K", "3")),
+    "keyframe_orientation_K4": ("float64", ("K", "4")),
+    "keyframe_thumbnail_KT": ("float32", ("K", "T")),
+    "keyframe_grid_K": ("int32", ("K",)),
+    "point_xyz_P3": ("float32", ("P", "3")),
+    "point_descriptor_PD": ("uint8", ("P", "D")),
+    "observation_point_O": ("int32", ("O",)),
+    "observation_keyframe_O": ("int32", ("O",)),
+}
+
+
+@dataclass(frozen=True)
+class SiteMap:
+    """A site map in memory; `info` holds what the header says beyond the arrays."""
+
+    model_sha256: str
+    camera: PinholeCamera
+    feature: str
+    max_features: int
+    arrays: dict[str, NDArray[Any]]
+    calibration: dict[str, float] = field(default_factory=dict)
+    build: dict[str, Any] = field(default_factory=dict)
+    contents_sha256: str = ""
+
+    @property
+    def keyframes(self) -> int:
+        """Number of keyframes."""
+        return int(self.arrays["keyframe_position_K3"].shape[0])
+
+    @property
+    def points(self) -> int:
+        """Number of 3D points."""
+        return int(self.arrays["point_xyz_P3"].shape[0])
+
+    def describe(self) -> dict[str, Any]:
+        """What `neuroloc map info` prints."""
+        return {
+            "format": MAP_FORMAT,
+            "model_sha256": self.model_sha256,
+            "camera": self.camera.to_dict(),
+            "feature": self.feature,
+            "max_features": self.max_features,
+            "keyframes": self.keyframes,
+            "points": self.points,
+            "observations": int(self.arrays["observation_point_O"].shape[0]),
+            "calibration": self.calibration,
+            "build": self.build,
+            "contents_sha256": self.contents_sha256,
+        }
+
+
+def _npy_bytes(array: NDArray[Any]) -> bytes:
+    buffer = io.BytesIO()
+    np.lib.format.write_array(buffer, np.ascontiguousarray(array), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def _contents_sha256(header: dict[str, Any], entries: dict[str, bytes]) -> str:
+    digest = hashlib.sha256()
+    digest.update(
+        json.dumps({k: v for k, v in header.items() if k != "contents_sha256"}, sort_keys=True).encode()
+    )
+    for name in sorted(entries):
+        digest.update(name.encode())
+        digest.update(entries[name])
+    return digest.hexdigest()
+
+
+def _check_shapes(path: Path, arrays: dict[str, NDArray[Any]]) -> None:
+    sizes: dict[str, int] = {}
+    for name, (dtype, dims) in ARRAYS.items():
+        if name not in arrays:
+            raise NeuroLocError(f"{path}: site map has no array {name}")
+        array = arrays[name]
+        if array.dtype != np.dtype(dtype) or array.ndim != len(dims):
+            raise NeuroLocError(
+                f"{path}: site map array {name} is {array.dtype} {array.shape}, not {dtype} {dims}"
+            )
+        for dim, size in zip(dims, array.shape, strict=True):
+            expected = int(dim) if dim.isdigit() else sizes.setdefault(dim, int(size))
+            if size != expected:
+                raise NeuroLocError(f"{path}: site map array {name} has {size} along {dim}, not {expected}")
+    points, keyframes = sizes["P"], sizes["K"]
+    if points == 0:
+        raise NeuroLocError(f"{path}: site map has no 3D points (nothing to refine against)")
+    if not all(
+        np.isfinite(arrays[n]).all()
+        for n in ("keyframe_position_K3", "keyframe_orientation_K4", "point_xyz_P3")
+    ):
+        raise NeuroLocError(f"{path}: site map has non-finite positions")
+    obs_point, obs_kf = arrays["observation_point_O"], arrays["observation_keyframe_O"]
+    if len(obs_point) and (
+        obs_point.min() < 0 or obs_point.max() >= points or obs_kf.min() < 0 or obs_kf.max() >= keyframes
+    ):
+        raise NeuroLocError(f"{path}: site map observations name points or keyframes it does not have")
+
+
+def write_site_map(site_map: SiteMap, out: Path) -> Path:
+    """Write `site_map` to `out` atomically; returns the path."""
+    _check_shapes(Path(out), site_map.arrays)
+    entries = {f"{name}.npy": _npy_bytes(site_map.arrays[name]) for name in ARRAYS}
+    header: dict[str, Any] = {
+        "format": MAP_FORMAT,
+        "model_sha256": site_map.model_sha256,
+        "camera": site_map.camera.to_dict(),
+        "feature": site_map.feature,
+        "max_features": site_map.max_features,
+        "calibration": site_map.calibration,
+        "build": site_map.build,
+        "arrays": {
+            name: [str(site_map.arrays[name].dtype), list(site_map.arrays[name].shape)] for name in ARRAYS
+        },
+        "entry_bytes": {name: len(data) for name, data in entries.items()},
+    }
+    header["contents_sha256"] = _contents_sha256(header, entries)
+
+    def save(tmp: Path) -> None:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as archive:
+            archive.writestr(HEADER, json.dumps(header, indent=2))
+            for name, data in entries.items():
+                archive.writestr(name, data)
+
+    return write_atomically(Path(out), save)
+
+
+def _read_header(path: Path, archive: zipfile.ZipFile) -> dict[str, Any]:
+    try:
+        info = archive.getinfo(HEADER)
+    except KeyError:
+        raise NeuroLocError(f"{path}: not a site map (no {HEADER})") from None
+    if info.file_size > MAX_HEADER_BYTES:
+        raise NeuroLocError(f"{path}: site map header of {info.file_size} bytes (at most {MAX_HEADER_BYTES})")
+    try:
+        header = json.loads(archive.read(info))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise NeuroLocError(f"{path}: site map header is not JSON ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != MAP_FORMAT:
+        raise NeuroLocError(f"{path}: not a site map (format is not {MAP_FORMAT!r})")
+    return header
+
+
+def read_site_map(path: Path) -> SiteMap:
+    """Read and check a site map; NeuroLocError with one line naming the file and the problem."""
+    path = Path(path)
+    if path.is_dir() or (path.exists() and not path.is_file()):
+        raise NeuroLocError(f"{path}: not a regular file, not a site map")
+    if not path.is_file():
+        raise NeuroLocError(f"{path}: no such site map file")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            header = _read_header(path, archive)
+            declared = header.get("entry_bytes")
+            if not isinstance(declared, dict) or set(declared) != {f"{n}.npy" for n in ARRAYS}:
+                raise NeuroLocError(f"{path}: site map header does not list its arrays")
+            entries: dict[str, bytes] = {}
+            for name, size in declared.items():
+                info = archive.getinfo(name)
+                if not isinstance(size, int) or info.file_size != size or size > MAX_ARRAY_BYTES:
+                    raise NeuroLocError(f"{path}: site map entry {name} is not the size its header declares")
+                entries[name] = archive.read(info)
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError) as exc:
+        raise NeuroLocError(f"{path}: site map is corrupt or truncated ({exc})") from None
+    if _contents_sha256(header, entries) != header.get("contents_sha256"):
+        raise NeuroLocError(f"{path}: site map contents do not match their sha256 (a corrupted file?)")
+    arrays: dict[str, NDArray[Any]] = {}
+    for name in ARRAYS:
+        try:
+            arrays[name] = np.lib.format.read_array(io.BytesIO(entries[f"{name}.npy"]), allow_pickle=False)
+        except ValueError as exc:
+            raise NeuroLocError(f"{path}: site map array {name} is unreadable ({exc})") from None
+    _check_shapes(path, arrays)
+    try:
+        camera = PinholeCamera.from_dict(header.get("camera") or {})
+    except CameraInfoError as exc:
+        raise NeuroLocError(f"{path}: site map {exc}") from None
+    return SiteMap(
+        model_sha256=str(header.get("model_sha256", "")),
+        camera=camera,
+        feature=str(header.get("feature", "")),
+        max_features=int(header.get("max_features", 0)),
+        arrays=arrays,
+        calibration={str(k): float(v) for k, v in (header.get("calibration") or {}).items()},
+        build=dict(header.get("build") or {}),
+        contents_sha256=str(header["contents_sha256"]),
+    )

@@ -1,0 +1,98 @@
+"""`neuroloc map build FORMAT ROOT --model M -o SITE.map` and `neuroloc map info SITE.map`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from neuroloc_ros.argtypes import positive_float
+from neuroloc_ros.data import add_dataset_arguments
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `neuroloc map`."""
+    from neuroloc_ros.sitemap.features import EXTRACTORS
+
+    parser = subparsers.add_parser(
+        "map",
+        help="build or inspect the site map that refines a model's poses",
+        description="A site map holds keyframes of the training set, their local features and the 3D "
+        "points triangulated between them from their known poses; the node, eval, bag-eval and replay "
+        "refine NeuroLoc's pose against it.",
+    )
+    commands = parser.add_subparsers(dest="map_command", metavar="COMMAND", required=True)
+    build = commands.add_parser(
+        "build",
+        help="build a site map from a training set for one model file",
+        description="Build the site map of the training split of FORMAT ROOT for MODEL; the map records "
+        "the model file's sha256 and is refused with any other model. Default output: beside MODEL, "
+        "with the suffix .map (where the node looks for it).",
+    )
+    add_dataset_arguments(build)
+    build.add_argument("--model", type=Path, required=True, metavar="MODEL", help="exported model file")
+    build.add_argument(
+        "-o", "--output", type=Path, metavar="SITE.map", help="default: MODEL with suffix .map"
+    )
+    build.add_argument("--feature", choices=EXTRACTORS, default="orb", help="local feature (%(default)s)")
+    build.add_argument("--max-features", type=int, default=2000, metavar="N", help="per image (%(default)s)")
+    build.add_argument(
+        "--spacing-m", type=positive_float, default=0.10, help="keyframe spacing in position (%(default)s m)"
+    )
+    build.add_argument(
+        "--spacing-deg", type=positive_float, default=8.0, help="keyframe spacing in angle (%(default)s deg)"
+    )
+    build.add_argument("--max-keyframes", type=int, default=1000, metavar="N", help="%(default)s")
+    build.add_argument(
+        "--calibration-tail",
+        type=positive_float,
+        default=0.1,
+        help="tail of each training sequence that calibrates the covariance (%(default)s)",
+    )
+    build.add_argument("--quiet", action="store_true", help="no progress bars")
+    build.set_defaults(func=_cmd_build)
+    info = commands.add_parser("info", help="print a site map's header as JSON")
+    info.add_argument("map", type=Path, metavar="SITE.map")
+    info.set_defaults(func=_cmd_info)
+
+
+def _cmd_build(args: argparse.Namespace) -> int:
+    from neuroloc_ros.data import dataset_from_args
+    from neuroloc_ros.errors import NeuroLocError
+    from neuroloc_ros.modelfile.site_map import write_site_map
+    from neuroloc_ros.sitemap.build import MapOptions, build_site_map
+    from neuroloc_ros.sitemap.pipeline import default_map_path
+
+    if args.max_features < 16 or args.max_keyframes < 2:
+        raise NeuroLocError("map build: --max-features must be at least 16 and --max-keyframes at least 2")
+    if not 0.0 < args.calibration_tail < 1.0:
+        raise NeuroLocError(f"map build: --calibration-tail {args.calibration_tail} must be between 0 and 1")
+    started = time.monotonic()
+    dataset = dataset_from_args(args, "train")
+    options = MapOptions(
+        feature=args.feature,
+        max_features=args.max_features,
+        spacing_m=args.spacing_m,
+        spacing_deg=args.spacing_deg,
+        max_keyframes=args.max_keyframes,
+        holdout=args.calibration_tail,
+    )
+    site_map = build_site_map(dataset, args.model, options, progress=not args.quiet)
+    out = write_site_map(site_map, args.output or default_map_path(args.model))
+    cal = site_map.calibration
+    print(
+        f"wrote {out}: {site_map.keyframes} keyframes, {site_map.points} points, "
+        f"{out.stat().st_size / 1e6:.1f} MB, built in {time.monotonic() - started:.0f} s; covariance "
+        f"calibrated on {cal.get('refined', 0):.0f} of {cal.get('frames', 0):.0f} tail frames "
+        f"(scales {cal.get('position_scale', 1.0):.2f} position, "
+        f"{cal.get('rotation_scale', 1.0):.2f} rotation)"
+    )
+    return 0
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from neuroloc_ros.modelfile.site_map import read_site_map
+
+    print(json.dumps(read_site_map(args.map).describe(), indent=2))
+    return 0

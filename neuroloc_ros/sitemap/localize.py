@@ -1,0 +1,287 @@
+"""Refinement (localize stage): NeuroLoc's pose picks keyframes, their 3D points and PnP make it exact.
+
+For one image and NeuroLoc's pose of it: the keyframes nearest that pose (and those nearest in the
+retrieval thumbnail) give the candidate 3D points; the image's local features are matched to them
+(ratio test), `cv2.solvePnPRansac` finds the inliers, `cv2.solvePnPRefineLM` refines on them (twice,
+re-collecting the inliers in between). The pose's covariance is the Gauss-Newton one of the
+reprojection residuals, sigma^2 (J^T J)^-1 with J over the world-frame position and rotation (the
+convention of the node's covariance: x y z in m^2, rotation about the map axes in rad^2), scaled by
+the map's calibration. Anything short of a verified pose is a fallback with its reason, never a
+half-refined pose: too few matches or inliers, a degenerate or non-finite solution, or a refined
+pose further from NeuroLoc's than the thresholds allow.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from msg_adapters.camera import PinholeCamera
+from msg_adapters.pose import quat_to_matrix, rotation_error_deg
+from neuroloc_ros.modelfile.site_map import SiteMap
+from neuroloc_ros.sitemap.features import Extractor, LocalFeatures, make_extractor, to_grey
+from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, pose_from_rvec, rvec_from_pose
+from neuroloc_ros.sitemap.keyframes import nearest_keyframes
+from neuroloc_ros.sitemap.matching import match_descriptors
+from neuroloc_ros.sitemap.thumbnails import thumbnail
+
+__all__ = ["FALLBACKS", "REFINED", "RefineOptions", "Refinement", "Refiner", "confidence_of"]
+
+REFINED = "refined"
+FALLBACKS = ("wrong_size", "no_keyframes", "few_matches", "few_inliers", "degenerate", "far_from_neuroloc")
+"""Why a frame fell back: image not the camera's size, no candidate keyframe, too few matches or
+inliers, a degenerate or non-finite solution, a refined pose too far from NeuroLoc's."""
+CONFIDENCE_SIGMA_M = 0.05
+"""The calibrated position sigma at which a refined pose's confidence is 0.5."""
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """The refinement's thresholds (node parameters `refine_*`; defaults not tuned on any test pass)."""
+
+    candidates: int = 8
+    retrieval_candidates: int = 4
+    max_candidate_angle_deg: float = 60.0
+    ratio: float = 0.85
+    ransac_error_px: float = 6.0
+    min_inliers: int = 30
+    max_correction_m: float = 1.5
+    max_correction_deg: float = 30.0
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """One frame's outcome: status `refined` with the verified pose, else one of FALLBACKS and the reason."""
+
+    status: str
+    reason: str
+    position: NDArray[np.float64] | None = None
+    orientation_wxyz: NDArray[np.float64] | None = None
+    covariance_66: NDArray[np.float64] | None = None
+    confidence: float = 0.0
+    matches: int = 0
+    inliers: int = 0
+    reprojection_px: float = math.nan
+    keyframes: tuple[int, ...] = ()
+
+    @property
+    def refined(self) -> bool:
+        """Whether the pose was verified and refined."""
+        return self.status == REFINED
+
+
+def confidence_of(covariance_66: NDArray[np.float64]) -> float:
+    """A refined pose's confidence in (0, 1): 1 / (1 + sigma / CONFIDENCE_SIGMA_M), sigma its RMS in m."""
+    sigma = math.sqrt(max(float(np.trace(covariance_66[:3, :3])) / 3.0, 0.0))
+    return 1.0 / (1.0 + sigma / CONFIDENCE_SIGMA_M)
+
+
+def _world_jacobian(
+    xyz_N3: NDArray[np.float64],
+    position: NDArray[np.float64],
+    wxyz: NDArray[np.float64],
+    k: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """d(pixels)/d(world position, rotation about the map axes), (2N, 6), by central differences."""
+    r_wc = quat_to_matrix(wxyz)
+    columns = []
+    for axis in range(6):
+        step = np.zeros(3)
+        step[axis % 3] = 1e-5
+        signed = []
+        for sign in (1.0, -1.0):
+            if axis < 3:
+                c, r = position + sign * step, r_wc
+            else:
+                c, r = position, cv2.Rodrigues(sign * step)[0] @ r_wc
+            r_cw = r.T
+            pixels, _ = cv2.projectPoints(xyz_N3, cv2.Rodrigues(r_cw)[0], -r_cw @ c, k, None)
+            signed.append(pixels.reshape(-1))
+        columns.append((signed[0] - signed[1]) / 2e-5)
+    return np.stack(columns, axis=1)
+
+
+class Refiner:
+    """Refines poses against one site map; thread-compatible (one call at a time per instance)."""
+
+    def __init__(self, site_map: SiteMap, options: RefineOptions | None = None) -> None:
+        self.map = site_map
+        self.options = options or RefineOptions()
+        self.extractor: Extractor = make_extractor(site_map.feature, site_map.max_features)
+        a = site_map.arrays
+        self._positions = a["keyframe_position_K3"]
+        self._axes = optical_axes(a["keyframe_orientation_K4"])
+        self._thumbnails = a["keyframe_thumbnail_KT"]
+        self._xyz = a["point_xyz_P3"].astype(np.float64)
+        self._descriptors = a["point_descriptor_PD"]
+        order = np.argsort(a["observation_keyframe_O"], kind="stable")
+        self._points_of = np.split(
+            a["observation_point_O"][order],
+            np.searchsorted(a["observation_keyframe_O"][order], np.arange(1, site_map.keyframes)),
+        )
+        self._scale_position = float(site_map.calibration.get("position_scale", 1.0))
+        self._scale_rotation = float(site_map.calibration.get("rotation_scale", 1.0))
+
+    def features(self, rgb: NDArray[np.uint8]) -> LocalFeatures:
+        """The image's local features (the expensive part; the node runs it beside the network)."""
+        return self.extractor.extract(to_grey(rgb))
+
+    def candidates(
+        self, rgb: NDArray[np.uint8], position: NDArray[np.float64], wxyz: NDArray[np.float64]
+    ) -> NDArray[np.int64]:
+        """Keyframes near NeuroLoc's pose, then those nearest in thumbnail, without repeats."""
+        o = self.options
+        axis = optical_axes(wxyz[None])[0]
+        near = nearest_keyframes(
+            self._positions,
+            self._axes,
+            position,
+            axis,
+            count=o.candidates,
+            max_angle_deg=o.max_candidate_angle_deg,
+        )
+        if o.retrieval_candidates <= 0:
+            return near
+        similar = np.argsort(-(self._thumbnails @ thumbnail(rgb)), kind="stable")[: o.retrieval_candidates]
+        return np.asarray(list(dict.fromkeys([*near.tolist(), *similar.tolist()])), dtype=np.int64)
+
+    def refine(
+        self,
+        rgb: NDArray[np.uint8],
+        position: NDArray[np.float64],
+        wxyz: NDArray[np.float64],
+        camera: PinholeCamera | None = None,
+        features: LocalFeatures | None = None,
+    ) -> Refinement:
+        """Refine NeuroLoc's pose (position, w-first quaternion) of `rgb`; never raises on bad geometry.
+
+        `camera` is the live image's (default: the map's); an image of another size than the camera
+        falls back.
+        """
+        camera = camera or self.map.camera
+        if rgb.shape[:2] != (camera.height, camera.width):
+            return Refinement(
+                "wrong_size",
+                f"image {rgb.shape[1]}x{rgb.shape[0]} is not the camera's {camera.width}x{camera.height}",
+            )
+        keyframes = self.candidates(rgb, position, wxyz)
+        if len(keyframes) == 0:
+            return Refinement("no_keyframes", "no keyframe looks the way NeuroLoc's pose does")
+        points = np.unique(np.concatenate([self._points_of[i] for i in keyframes]))
+        features = features if features is not None else self.features(rgb)
+        kf = tuple(int(i) for i in keyframes)
+        if len(points) < 2 or len(features) < 2:
+            return Refinement(
+                "few_matches", f"{len(features)} features, {len(points)} map points", keyframes=kf
+            )
+        qi, pi = match_descriptors(
+            features.descriptors_ND, self._descriptors[points], self.extractor.norm, ratio=self.options.ratio
+        )
+        matches = len(qi)
+        if matches < self.options.min_inliers:
+            return Refinement(
+                "few_matches",
+                f"{matches} matches < {self.options.min_inliers}",
+                matches=matches,
+                keyframes=kf,
+            )
+        xyz = self._xyz[points[pi]]
+        uv = features.keypoints_N2[qi].astype(np.float64)
+        return self._solve(xyz, uv, camera.matrix(), (position, wxyz), matches=matches, kf=kf)
+
+    def _solve(
+        self,
+        xyz: NDArray[np.float64],
+        uv: NDArray[np.float64],
+        k: NDArray[np.float64],
+        prior: tuple[NDArray[np.float64], NDArray[np.float64]],
+        *,
+        matches: int,
+        kf: tuple[int, ...],
+    ) -> Refinement:
+        o = self.options
+        prior_position, prior_wxyz = prior
+
+        def fallback(status: str, reason: str, inliers: int = 0) -> Refinement:
+            return Refinement(status, reason, matches=matches, inliers=inliers, keyframes=kf)
+
+        rvec0, tvec0 = rvec_from_pose(prior_position, prior_wxyz)
+        try:
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                xyz,
+                uv,
+                k,
+                None,
+                rvec0.copy(),
+                tvec0.copy(),
+                useExtrinsicGuess=False,
+                iterationsCount=1000,
+                reprojectionError=o.ransac_error_px,
+                confidence=0.9999,
+                flags=cv2.SOLVEPNP_EPNP,
+            )
+        except cv2.error:
+            return fallback("degenerate", "PnP failed on degenerate matches")
+        if not ok or inliers is None or len(inliers) < o.min_inliers:
+            return fallback(
+                "few_inliers",
+                f"{0 if inliers is None else len(inliers)} inliers < {o.min_inliers}",
+                0 if inliers is None else len(inliers),
+            )
+        keep = inliers.reshape(-1)
+        for _ in range(2):
+            rvec, tvec = cv2.solvePnPRefineLM(xyz[keep], uv[keep], k, None, rvec, tvec)
+            pixels, _ = cv2.projectPoints(xyz, rvec, tvec, k, None)
+            errors = np.linalg.norm(pixels.reshape(-1, 2) - uv, axis=1)
+            keep = np.flatnonzero(errors < o.ransac_error_px)
+            if len(keep) < o.min_inliers:
+                return fallback(
+                    "few_inliers", f"{len(keep)} inliers < {o.min_inliers} after refinement", len(keep)
+                )
+        rvec, tvec = cv2.solvePnPRefineLM(xyz[keep], uv[keep], k, None, rvec, tvec)
+        position, wxyz = pose_from_rvec(rvec, tvec)
+        r_cw, t_cw = camera_from_world(position, wxyz)
+        depth = (xyz[keep] @ r_cw.T + t_cw)[:, 2]
+        if not (np.isfinite(position).all() and np.isfinite(wxyz).all()) or np.mean(depth > 0) < 0.99:
+            return fallback("degenerate", "PnP gave a pose behind its points", len(keep))
+        moved = float(np.linalg.norm(position - prior_position))
+        turned = float(rotation_error_deg(prior_wxyz, wxyz))
+        if moved > o.max_correction_m or turned > o.max_correction_deg:
+            return fallback(
+                "far_from_neuroloc",
+                f"refined pose {moved:.2f} m / {turned:.1f} deg from NeuroLoc's",
+                len(keep),
+            )
+        residual = (cv2.projectPoints(xyz[keep], rvec, tvec, k, None)[0].reshape(-1, 2) - uv[keep]).reshape(
+            -1
+        )
+        covariance = self._covariance(xyz[keep], position, wxyz, k, residual)
+        if covariance is None:
+            return fallback("degenerate", "degenerate geometry (the PnP Jacobian is singular)", len(keep))
+        rms = float(np.sqrt(np.mean(residual**2) * 2.0))
+        return Refinement(
+            REFINED, "", position, wxyz, covariance, confidence_of(covariance), matches, len(keep), rms, kf
+        )
+
+    def _covariance(
+        self,
+        xyz: NDArray[np.float64],
+        position: NDArray[np.float64],
+        wxyz: NDArray[np.float64],
+        k: NDArray[np.float64],
+        residual: NDArray[np.float64],
+    ) -> NDArray[np.float64] | None:
+        jacobian = _world_jacobian(xyz, position, wxyz, k)
+        information = jacobian.T @ jacobian
+        if not np.isfinite(information).all() or np.linalg.cond(information) > 1e14:
+            return None
+        dof = max(len(residual) - 6, 1)
+        sigma2 = max(float(residual @ residual) / dof, 0.05**2)
+        covariance = sigma2 * np.linalg.inv(information)
+        scale = np.sqrt(np.r_[[self._scale_position] * 3, [self._scale_rotation] * 3])
+        covariance = covariance * np.outer(scale, scale)
+        return 0.5 * (covariance + covariance.T)

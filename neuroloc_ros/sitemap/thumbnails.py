@@ -1,0 +1,20 @@
+"""The retrieval thumbnail: the global image descriptor of the retrieval baseline and the map's keyframes."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["THUMBNAIL", "thumbnail"]
+
+THUMBNAIL = (32, 24)
+
+
+def thumbnail(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """A 32 x 24 grey thumbnail of an RGB image, flattened, zero mean and unit norm (float32)."""
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+    small = cv2.resize(grey, THUMBNAIL, interpolation=cv2.INTER_AREA).astype(np.float32).reshape(-1)
+    small -= small.mean()
+    norm = float(np.linalg.norm(small))
+    return small / norm if norm > 0 else small
