@@ -30,3 +30,18 @@ def non_negative_float(text: str) -> float:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
     return value
+
+
+# ROS_DOMAIN_ID's range: DDS maps a domain to UDP ports, and above 232 they pass 65535 (REP 2000 notes).
+MAX_ROS_DOMAIN_ID = 232
+
+
+def ros_domain_id(text: str) -> int:
+    """A ROS_DOMAIN_ID, 0 to MAX_ROS_DOMAIN_ID."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= value <= MAX_ROS_DOMAIN_ID:
+        raise argparse.ArgumentTypeError(f"{value} is not a ROS domain id (0 to {MAX_ROS_DOMAIN_ID})")
+    return value

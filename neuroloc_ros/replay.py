@@ -2,10 +2,12 @@
 
 The node runs in its own process (or, with --no-start, is one already running). The bag's image
 messages go into DDS as the recorded CDR bytes, at the recorded pace times --rate, or with
---lossless one at a time, each after the previous image's pose came back. Poses on
-/neuroloc/pose (and grid cells on /neuroloc/grid_cell) are matched to the images on header
-stamps; the report is bag-eval's (`bag_scoring.write_outputs`) plus per-frame latency_ms and, in
-report.json's meta and live.json, latency p50/p90/max, drop rate and input/output rates.
+--lossless one at a time, each after the previous image's pose came back. A node started here has
+a name of its own (neuroloc_replay_<pid>), so only its poses are read, never another publisher's
+on /neuroloc/pose. Its poses on /<name>/pose and grid cells on /<name>/grid_cell (with --no-start,
+the running node's /neuroloc/...) are matched to the images on header stamps; the report is
+bag-eval's (`bag_scoring.write_outputs`) plus per-frame latency_ms and, in report.json's meta and
+live.json, latency p50/p90/max, drop rate and input/output rates.
 
 ROS isolation: a node started here runs on ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE from
 the environment when they are set, else on a domain of its own (10 + pid % 90) with LOCALHOST
@@ -42,9 +44,7 @@ from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 
 LOG = logging.getLogger(__name__)
-POSE_TOPIC = bags.POSE_TOPIC
-GRID_TOPIC = "/neuroloc/grid_cell"
-REJECTED_TOPIC = "/neuroloc/pose_rejected"
+RUNNING_NODE = "neuroloc"  # the node --no-start talks to
 START_TIMEOUT_S = 120.0
 LOSSLESS_TIMEOUT_S = 30.0
 DRAIN_S = 2.0
@@ -72,10 +72,15 @@ class Received:
     cond: threading.Condition = field(default_factory=threading.Condition)
 
 
+def replay_node_name() -> str:
+    """The name of a node this process starts: its own, so no other node's poses are taken for its."""
+    return f"neuroloc_replay_{os.getpid()}"
+
+
 def replay_node_command(
-    model: Path, image_topic: str, compressed: bool, lossless: bool, gate: GateSettings
+    model: Path, image_topic: str, compressed: bool, lossless: bool, gate: GateSettings, *, name: str
 ) -> list[str]:
-    """neuroloc_node's command line: the model, transport and QoS the bag needs, frozen memory, the gate."""
+    """neuroloc_node's command line: name, model, transport and QoS the bag needs, frozen memory, gate."""
     input_name = "image/compressed" if compressed else "image"
     params: dict[str, object] = {
         "model_path": Path(model).resolve(),
@@ -84,14 +89,16 @@ def replay_node_command(
         "online_memory": False,
         **{name: float(value) for name, value in gate._asdict().items()},
     }
-    remaps = {input_name: image_topic, "camera_info": bags.camera_info_topic(image_topic)}
+    remaps = {"__node": name, input_name: image_topic, "camera_info": bags.camera_info_topic(image_topic)}
     return node_command(params, remaps)
 
 
 class LiveClient(RosClient):
     """The replaying side in ROS: the image publisher and the pose / grid-cell subscriptions."""
 
-    def __init__(self, domain_id: int, image_topic: str, compressed: bool, camera_info: bytes | None) -> None:
+    def __init__(
+        self, domain_id: int, image_topic: str, compressed: bool, camera_info: bytes | None, node_name: str
+    ) -> None:
         from geometry_msgs.msg import PoseStamped
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CameraInfo, CompressedImage, Image
@@ -108,11 +115,12 @@ class LiveClient(RosClient):
         self.camera_info_publisher = self.node.create_publisher(
             CameraInfo, bags.camera_info_topic(image_topic), QoSProfile(depth=1)
         )
-        self.poses = self.node.create_subscription(PoseStamped, POSE_TOPIC, self._on_pose, reliable)
+        outputs = f"/{node_name}"
+        self.poses = self.node.create_subscription(PoseStamped, f"{outputs}/pose", self._on_pose, reliable)
         self.rejected = self.node.create_subscription(
-            PoseStamped, REJECTED_TOPIC, lambda msg: self._on_pose(msg, rejected=True), reliable
+            PoseStamped, f"{outputs}/pose_rejected", lambda msg: self._on_pose(msg, rejected=True), reliable
         )
-        self.cells = self.node.create_subscription(Marker, GRID_TOPIC, self._on_cell, reliable)
+        self.cells = self.node.create_subscription(Marker, f"{outputs}/grid_cell", self._on_cell, reliable)
 
     def _on_pose(self, msg: Any, rejected: bool = False) -> None:
         now = time.monotonic()
@@ -316,13 +324,15 @@ def replay(
     saved_env = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
     os.environ.update({k: env[k] for k in saved_env if k in env})
     node = client = None
+    node_name = replay_node_name() if start_node else RUNNING_NODE
     source = ImageSource(bag, image_topic, max_frames)
     try:
         if start_node:
-            command = replay_node_command(model, image_topic, compressed, lossless, gate)
+            command = replay_node_command(model, image_topic, compressed, lossless, gate, name=node_name)
             node = NodeProcess(command, env, out / "node.log")
         info = bags.first_camera_info(bag, image_topic)
-        client = LiveClient(domain, image_topic, compressed, None if info is None else info[1])
+        camera_info = None if info is None else info[1]
+        client = LiveClient(domain, image_topic, compressed, camera_info, node_name)
         LOG.info("waiting for neuroloc_node (domain %d) to serve %s ...", domain, image_topic)
         wait_connected(client, node, START_TIMEOUT_S)
         bar = tqdm(total=total, desc="replay", unit="img", file=sys.stderr, disable=not progress)

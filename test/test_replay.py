@@ -9,7 +9,7 @@ import pytest
 from test_bag_eval import IMAGE_TOPIC, write_bag
 
 from neuroloc_ros.cli import main
-from neuroloc_ros.ros_client import NodeProcess, node_command
+from neuroloc_ros.ros_client import NodeProcess, RosClient, node_command
 
 
 def per_frame(out: Path) -> dict[int, dict[str, float]]:
@@ -33,11 +33,36 @@ def offline(tmp_path: Path, tiny_model: Path) -> tuple[Path, dict[int, dict[str,
     return bag, per_frame(out)
 
 
-def test_lossless_replay_equals_bag_eval(ros_domain: int, tmp_path: Path, tiny_model: Path, offline) -> None:
+class Impostor(RosClient):
+    """Another publisher on /neuroloc/pose in the replay's domain: poses 1e6 m off, on the bag's stamps."""
+
+    def __init__(self, domain: int, stamps_ns: list[int]) -> None:
+        from geometry_msgs.msg import PoseStamped
+
+        super().__init__("impostor", domain)
+        publisher = self.node.create_publisher(PoseStamped, "/neuroloc/pose", 10)
+
+        def publish() -> None:
+            for stamp in stamps_ns:
+                msg = PoseStamped()
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+                msg.pose.position.x, msg.pose.orientation.w = 1e6, 1.0
+                publisher.publish(msg)
+
+        self.node.create_timer(0.05, publish)
+
+
+def test_lossless_replay_equals_bag_eval_and_reads_only_its_own_nodes_poses(
+    ros_domain: int, tmp_path: Path, tiny_model: Path, offline
+) -> None:
     bag, expected = offline
     out = tmp_path / "live"
     argv = ["replay", str(bag), "--model", str(tiny_model), "--lossless", "--out", str(out), "--quiet"]
-    assert main(argv) == 0
+    impostor = Impostor(ros_domain, sorted(expected))
+    try:
+        assert main(argv) == 0
+    finally:
+        impostor.close()
     live = per_frame(out)
     assert live.keys() == expected.keys()
     for stamp, row in live.items():
@@ -50,7 +75,7 @@ def test_lossless_replay_equals_bag_eval(ros_domain: int, tmp_path: Path, tiny_m
     report = json.loads((out / "report.json").read_text())
     assert report["meta"]["live"] == stats
     assert stats["node_started"]
-    assert "[neuroloc]" in (out / "node.log").read_text()
+    assert "[neuroloc_replay_" in (out / "node.log").read_text()  # a node name of its own
 
 
 def test_replay_into_a_running_node(

@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from neuroloc_ros import bags
+from neuroloc_ros.argtypes import ros_domain_id
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 
@@ -300,5 +301,7 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument("--rounds", type=int, default=20, help="timed bare-model runs (default 20)")
     p.add_argument("--threads", type=int, default=1, help="torch threads, node and bare model (default 1)")
     p.add_argument("--plot", type=Path, help="also write a latency histogram PNG here")
-    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the run (default 150 + pid %% 80)")
+    p.add_argument(
+        "--domain-id", type=ros_domain_id, help="ROS_DOMAIN_ID for the run (default 150 + pid %% 80)"
+    )
     p.set_defaults(func=_cmd)

@@ -39,11 +39,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from neuroloc_ros.argtypes import positive_float, ros_domain_id
 from neuroloc_ros.bench.node import START_TIMEOUT_S, PoseMonitor, _warm_up, bench_image
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.ros_client import NodeProcess, isolated_environment, node_command
 
 SOAK_FACTOR = 0.9
+MAX_MINUTES = 7 * 24 * 60
 FLOOD_S = 4.0  # the first second of the flood is not counted
 FLOOD_FACTOR, FLOOD_MIN_HZ, FLOOD_MAX_HZ = 2.5, 10.0, 100.0
 BAD_EVERY = 8
@@ -410,8 +412,8 @@ def _cmd(args: argparse.Namespace) -> int:
     model = Path(args.model or default_model_path())
     if not model.is_file():
         raise NeuroLocError(f"{model}: no such model file")
-    if not args.minutes > 0 or (args.rate is not None and not args.rate > 0):
-        raise NeuroLocError("--minutes and --rate must be > 0")
+    if args.minutes > MAX_MINUTES:
+        raise NeuroLocError(f"--minutes {args.minutes:g}: at most {MAX_MINUTES} (a week)")
     domain = args.domain_id if args.domain_id is not None else 150 + os.getpid() % 80
     try:
         size = tuple(int(v) for v in args.size.lower().split("x"))
@@ -437,11 +439,16 @@ def register(benches: argparse._SubParsersAction) -> None:
     p = benches.add_parser(
         "soak", help="neuroloc_node for N minutes at its sustained rate: bad frames, parameter changes"
     )
-    p.add_argument("--minutes", type=float, default=10.0, help="soak duration (default 10)")
+    p.add_argument(
+        "--minutes",
+        type=positive_float,
+        default=10.0,
+        help=f"soak duration (default 10, at most {MAX_MINUTES})",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--model", type=Path, help="exported model (default: the bundled demo model)")
     p.add_argument(
-        "--rate", type=float, help=f"input rate in Hz (default {SOAK_FACTOR:g} x the measured one)"
+        "--rate", type=positive_float, help=f"input rate in Hz (default {SOAK_FACTOR:g} x the measured one)"
     )
     p.add_argument(
         "--param-every",
@@ -452,5 +459,7 @@ def register(benches: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--size", default="320x240", help="good frames' WIDTHxHEIGHT (default %(default)s)")
     p.add_argument("--threads", type=int, default=1, help="the node's torch threads (default 1)")
-    p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID for the run (default 150 + pid %% 80)")
+    p.add_argument(
+        "--domain-id", type=ros_domain_id, help="ROS_DOMAIN_ID for the run (default 150 + pid %% 80)"
+    )
     p.set_defaults(func=_cmd)

@@ -2,7 +2,8 @@
 
 Each frame's `transform_matrix` is camera-to-world with OpenGL camera axes (x right, y up,
 z backward); multiplying its rotation by diag(1, -1, -1) gives the OpenCV/ROS optical frame
-(x right, y down, z forward). `file_path` is relative to the JSON file. Intrinsics `fl_x`,
+(x right, y down, z forward). `file_path` is relative to the JSON file and must stay inside its
+folder (an absolute path or one climbing out with `..` is refused). Intrinsics `fl_x`,
 `fl_y`, `cx`, `cy` (or instant-ngp's `camera_angle_x`) are read per frame, falling back to the
 file's global values. Captures have no split: frames sorted by `file_path`, every `holdout`-th
 (0, N, 2N, ...) is the test split. Timestamps are the sorted index at a nominal 30 Hz.
@@ -16,6 +17,7 @@ its images (poses only, before the download) lists every frame, so `data info` s
 import json
 import logging
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -37,22 +39,50 @@ def opengl_to_optical(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def _intrinsics(entry: dict, defaults: dict) -> NDArray[np.float64] | None:
+def _number(name: str, value: object, where: str) -> float:
+    """A finite number > 0 from the JSON, else one line naming the key."""
+    try:
+        number = float(value)  # type: ignore[arg-type]  # checked right here
+    except (TypeError, ValueError, OverflowError):
+        raise NeuroLocError(f"{where}: {name} {value!r} is not a number") from None
+    if not (math.isfinite(number) and number > 0.0):
+        raise NeuroLocError(f"{where}: {name} {value!r} must be a finite number > 0")
+    return number
+
+
+def _intrinsics(entry: dict, defaults: dict, where: str) -> NDArray[np.float64] | None:
     def get(key: str) -> object:
         return entry.get(key, defaults.get(key))
 
-    width, height = get("w"), get("h")
-    fx, fy = get("fl_x"), get("fl_y")
-    if fx is None and get("camera_angle_x") is not None and width is not None:
-        fx = 0.5 * float(width) / math.tan(0.5 * float(get("camera_angle_x")))
+    def number(key: str) -> float | None:
+        value = get(key)
+        return None if value is None else _number(key, value, where)
+
+    width, height = number("w"), number("h")
+    fx, fy = number("fl_x"), number("fl_y")
+    angle = number("camera_angle_x")
+    if fx is None and angle is not None and width is not None:
+        if angle >= math.pi:
+            raise NeuroLocError(f"{where}: camera_angle_x {angle} is not below pi (180 degrees)")
+        fx = 0.5 * width / math.tan(0.5 * angle)
     if fx is None:
         return None
     fy = fx if fy is None else fy
-    cx = get("cx") if get("cx") is not None else (float(width) / 2 if width is not None else None)
-    cy = get("cy") if get("cy") is not None else (float(height) / 2 if height is not None else None)
+    cx = number("cx") if get("cx") is not None else (width / 2 if width is not None else None)
+    cy = number("cy") if get("cy") is not None else (height / 2 if height is not None else None)
     if cx is None or cy is None:
         return None
-    return np.array([[float(fx), 0.0, float(cx)], [0.0, float(fy), float(cy)], [0.0, 0.0, 1.0]])
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def _inside(json_file: Path, number: int, file_path: str) -> str:
+    """`file_path` when it names a file under the capture's folder, else one line saying it does not."""
+    parts = Path(os.path.normpath(file_path)).parts
+    if Path(file_path).is_absolute() or not parts or parts[0] == "..":
+        raise NeuroLocError(
+            f"{json_file}: frame {number} file_path {file_path!r} lies outside the capture's folder"
+        )
+    return file_path
 
 
 def _image_path(base: Path, file_path: str) -> Path:
@@ -75,6 +105,8 @@ def load(root: Path, split: str, *, holdout: int = DEFAULT_HOLDOUT, strict: bool
         content = json.loads(json_file.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise NeuroLocError(f"{json_file}: not valid JSON ({exc})") from exc
+    except RecursionError:
+        raise NeuroLocError(f"{json_file}: not a transforms.json (nested too deeply to read)") from None
     entries = content.get("frames") if isinstance(content, dict) else None
     if not isinstance(entries, list):
         raise NeuroLocError(f"{json_file}: no 'frames' list")
@@ -88,7 +120,8 @@ def load(root: Path, split: str, *, holdout: int = DEFAULT_HOLDOUT, strict: bool
             raise NeuroLocError(f"{json_file}: frame {number} {problem}") from exc
         if matrix.shape not in ((4, 4), (3, 4)) or not np.all(np.isfinite(matrix)):
             raise NeuroLocError(f"{json_file}: frame {number} ({file_path}) has no finite 4x4 transform")
-        parsed.append((file_path, matrix, _intrinsics(entry, content)))
+        file_path = _inside(json_file, number, file_path)
+        parsed.append((file_path, matrix, _intrinsics(entry, content, f"{json_file}: frame {number}")))
     parsed.sort(key=lambda item: item[0])
     listed = [
         (index, *item) for index, item in enumerate(parsed) if (index % holdout == 0) == (split == "test")

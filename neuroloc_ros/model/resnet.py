@@ -119,7 +119,8 @@ class ResNetEncoder(nn.Module):
 def load_resnet_weights(encoder: ResNetEncoder, file: Path) -> int:
     """Copy a torchvision ResNet state dict (fc skipped) into `encoder`; returns tensors loaded.
 
-    Missing or unexpected keys and shape mismatches raise NeuroLocError naming the file.
+    Missing or unexpected keys, shape mismatches and non-finite values raise NeuroLocError naming
+    the file.
     """
     from neuroloc_ros.checkpoint import read_torch_file
 
@@ -146,5 +147,7 @@ def load_resnet_weights(encoder: ResNetEncoder, file: Path) -> int:
             raise NeuroLocError(
                 f"{file}: {key} has shape {tuple(value.shape)}, the encoder needs {tuple(wanted[key].shape)}"
             )
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise NeuroLocError(f"{file}: {key} holds non-finite values (NaN or inf); refused")
     encoder.load_state_dict(given, strict=False)
     return len(given)
