@@ -39,6 +39,7 @@ from neuroloc_ros.inference import Prediction
 from neuroloc_ros.node import messages
 from neuroloc_ros.node.camera import CameraContract, CameraVerdict
 from neuroloc_ros.node.gating import Gate
+from neuroloc_ros.node.launch_args import check_params_files
 from neuroloc_ros.node.params import (
     MODEL_PARAMETERS,
     SUBSCRIPTION_PARAMETERS,
@@ -473,7 +474,16 @@ def describe(result: Relocalization | str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `neuroloc_node`: exit 0 on shutdown, 1 when start-up fails (one error line)."""
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    args = argv if argv is not None else sys.argv
+    try:
+        check_params_files(args)
+        rclpy.init(args=args)
+    except NeuroLocError as exc:
+        print(f"neuroloc_node: error: {exc}", file=sys.stderr)
+        return 1
+    except _rclpy.RCLError as exc:
+        print(f"neuroloc_node: error: the ROS arguments are not valid ({first_line(exc)})", file=sys.stderr)
+        return 1
     node = None
     executor = MultiThreadedExecutor(num_threads=3)
     code = 0

@@ -40,6 +40,7 @@ from neuroloc_ros.checkpoint import Checkpoint, PoseStats, load_checkpoint, save
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.evaluation.metrics import FrameResults, rotation_error_vectors, summarize
+from neuroloc_ros.interrupt import Interrupted, deferred_sigint
 from neuroloc_ros.model import GridSpec, NeuroLocLoss, build_model, load_backbone_weights
 from neuroloc_ros.model.rotation import rotation_to_quat
 from neuroloc_ros.model.uncertainty import calibrate, dropout_masks, frame_signals
@@ -400,6 +401,11 @@ class Trainer:
         )
         for epoch in epochs:
             record: dict[str, Any] = {"epoch": epoch + 1, **self.run_epoch(epoch)}
+            if not math.isfinite(record["loss"]):
+                raise NeuroLocError(
+                    f"training diverged: the loss of epoch {epoch + 1} is {record['loss']} (not finite); "
+                    f"stopped ({self.kept()})"
+                )
             record.update({k: float(getattr(self.loss, k).detach()) for k in ("alpha", "beta", "gamma")})
             record["lr"] = self.optimizer.param_groups[0]["lr"]
             if self.net.hebbian is not None:
@@ -414,13 +420,16 @@ class Trainer:
                     record["val_median_rotation_deg"] = validation["median_rotation_deg"]
                     if self.best is None or validation["median_position_m"] < self.best:
                         self.best = validation["median_position_m"]
-                        save_checkpoint(best, self.checkpoint(done))
+                        with deferred_sigint():
+                            save_checkpoint(best, self.checkpoint(done))
             self.history.append(record)
             if main:
                 epochs.set_postfix(loss=f"{record['loss']:.3f}", img_s=f"{record['images_per_s']:.1f}")
-                if done % cfg.checkpoint_every == 0 or final:
-                    save_checkpoint(last, self.checkpoint(done))
-                write_history(self.history, self.out_dir)
+                with deferred_sigint():  # Ctrl-C waits for the files: last.pt is never half written
+                    if done % cfg.checkpoint_every == 0 or final:
+                        save_checkpoint(last, self.checkpoint(done))
+                        self.start_epoch = done
+                    write_history(self.history, self.out_dir)
             distributed.barrier(self.ctx)
         seconds = time.perf_counter() - start
         if main and self.history:
@@ -428,6 +437,13 @@ class Trainer:
         return TrainResult(
             self.out_dir, last, best if best.is_file() else None, cfg.epochs, seconds, self.history
         )
+
+    def kept(self) -> str:
+        """What a stopped run leaves: last.pt and the epoch it holds, for the one-line message."""
+        last = self.out_dir / "last.pt"
+        if not last.is_file():
+            return "no checkpoint was written"
+        return f"{last} holds epoch {self.start_epoch}; --resume continues from it"
 
     def close(self) -> None:
         """Leave the process group (if any)."""
@@ -487,5 +503,7 @@ def train(
         if resume:
             trainer.resume()
         return trainer.fit()
+    except KeyboardInterrupt:
+        raise Interrupted(f"training interrupted; {trainer.kept()}") from None
     finally:
         trainer.close()
