@@ -167,3 +167,41 @@ def test_sigint_while_a_checkpoint_is_written_exits_130_and_keeps_it_whole(synth
     assert not list(out.glob(".last.pt.*"))
     epochs = int(lines[0].split("holds epoch ")[1].split(";")[0])
     assert load_checkpoint(out / "last.pt").train_state["epoch"] == epochs >= 1
+
+
+# --- bags --------------------------------------------------------------------------------------
+
+
+def test_a_zero_quaternion_ground_truth_sample_is_one_line_naming_the_bag(tmp_path: Path, tiny_model: Path):
+    from test_bag_eval import GT_TOPIC, IMAGE_TOPIC, T0, frame_rgb
+
+    from neuroloc_ros import bags
+
+    bag = tmp_path / "bag"
+    with bags.BagWriter(bag) as writer:
+        writer.add_topic(IMAGE_TOPIC, bags.IMAGE)
+        writer.add_topic(GT_TOPIC, bags.POSE_STAMPED)
+        writer.write(IMAGE_TOPIC, T0, bags.image_msg(frame_rgb(0), T0, "camera"))
+        pose = bags.pose_stamped_msg(np.zeros(3), np.array([1.0, 0, 0, 0]), T0, "map")
+        pose.pose.orientation.w = 0.0
+        writer.write(GT_TOPIC, T0, pose)
+    done = run("bag-eval", str(bag), "--model", str(tiny_model), "--out", str(tmp_path / "out"), "--quiet")
+    one_line(
+        done, 2, f"{bag}: {GT_TOPIC}: a geometry_msgs/msg/PoseStamped message stamped {T0} ns has a zero"
+    )
+
+
+def test_a_bag_with_garbage_metadata_but_an_intact_mcap_is_evaluated_in_full(
+    tmp_path: Path, tiny_model: Path
+):
+    from test_bag_eval import write_bag
+
+    bag = write_bag(tmp_path / "bag", frames=6)
+    (bag / "metadata.yaml").write_bytes(b"\x00\xff garbage: [")
+    out = tmp_path / "out"
+    done = run("bag-eval", str(bag), "--model", str(tiny_model), "--out", str(out), "--quiet")
+    assert done.returncode == 0, done.stderr
+    assert "corrupt or truncated" not in done.stderr + done.stdout
+    report = json.loads((out / "report.json").read_text())
+    assert next(iter(report["methods"].values()))["frames"] == 6
+    assert report["meta"]["damage"] is None

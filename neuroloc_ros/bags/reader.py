@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.errors import ReaderError
+from rosbags.rosbag2.storage_mcap import McapReader
 
 from msg_adapters.image import ImageConversionError, message_to_rgb
 from msg_adapters.pose import canonical, xyzw_to_wxyz
@@ -51,7 +52,7 @@ _BAG_ERRORS = (ReaderError, OSError, EOFError, ValueError, KeyError, IndexError,
 
 
 @contextmanager
-def _open(path: str | Path) -> Iterator[Reader | CutMcapReader]:
+def _open(path: str | Path) -> Iterator[Reader | McapReader | CutMcapReader]:
     """An open Reader; any failure while opening or reading becomes one NeuroLocError line.
 
     A cut-off mcap recording (no footer) is read up to the cut, where reading raises.
@@ -74,11 +75,22 @@ def _open(path: str | Path) -> Iterator[Reader | CutMcapReader]:
         reader.close()
 
 
-def _cut_mcap(path: Path) -> CutMcapReader | None:
-    """The intact part of a cut-off mcap recording (its damage raises while reading), or None."""
+def _cut_mcap(path: Path) -> McapReader | CutMcapReader | None:
+    """The bag's mcap file read without metadata.yaml, or None when it has no one mcap file.
+
+    Whole when the file is intact (only metadata.yaml was unreadable), else its intact part (a
+    cut-off recording, whose damage raises while reading).
+    """
     file = mcap_file(path)
     if file is None:
         return None
+    whole = McapReader(file)
+    try:
+        whole.open()
+    except _BAG_ERRORS:
+        pass
+    else:
+        return whole
     try:
         return CutMcapReader(file)
     except _BAG_ERRORS:
@@ -186,7 +198,10 @@ def read_poses(path: str | Path, topic: str, *, keep_before_damage: bool = False
     except NeuroLocError:
         if not (keep_before_damage and messages):
             raise
-    poses = [pose_of(msg) for _, msg in messages]
+    try:
+        poses = [pose_of(msg) for _, msg in messages]
+    except NeuroLocError as exc:
+        raise NeuroLocError(f"{path}: {topic}: {exc}") from None
     return Poses(
         stamps_ns=np.array([stamp_ns(msg) for _, msg in messages], dtype=np.int64),
         positions=np.reshape([p for p, _ in poses], (-1, 3)),
