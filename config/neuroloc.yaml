@@ -7,6 +7,9 @@ neuroloc:
     # Exported model (neuroloc export ...). Default: the bundled <share>/neuroloc_ros/models/demo.pt.
     # A new path is loaded and run once before it replaces the serving model.
     # model_path: /path/to/model.pt
+    # Site map (neuroloc map build) that refines the poses: auto = MODEL.map beside model_path
+    # (none there: NeuroLoc alone, said once), '' = refinement off, else a path.
+    map_path: auto
     device: cpu                 # cpu | cuda | auto
     num_threads: 0              # CPU inference threads, 0 = torch default
     global_frame_id: map        # frame_id of every output
@@ -28,8 +31,14 @@ neuroloc:
     # The camera contract: camera_info (beside the image topic) against the model's training camera.
     adapt_intrinsics: true      # warp differing images to the training camera; false: ERROR in /diagnostics
     intrinsics_tolerance: 0.01  # served as they are below this (corner shift under the warp / width)
+    # Refinement against the site map (a frame that fails it keeps NeuroLoc's pose, flagged as a fallback).
+    refine_candidates: 8              # keyframes nearest NeuroLoc's pose to match against
+    refine_min_inliers: 30            # PnP inliers a refined pose needs
+    refine_ransac_error_px: 6.0       # inlier reprojection error, pixels
+    refine_max_correction_m: 1.5      # a refined pose further from NeuroLoc's falls back
+    refine_max_correction_deg: 30.0
     # Gating: a frame failing a check goes to ~/pose_rejected only, counted in /diagnostics.
-    min_confidence: 0.0         # calibrated models only; 0 = off
+    min_confidence: 0.1         # refined frames (and calibrated models); fallbacks have 0; 0 = off
     max_jump_m: 0.5             # allowed jump from the last accepted pose, plus max_speed_mps x dt; 0 = off
     max_jump_deg: 20.0          # the same for rotation, plus max_turn_dps x dt; 0 = off
     max_speed_mps: 1.0          # the robot's top speed

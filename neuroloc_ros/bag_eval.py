@@ -30,6 +30,7 @@ from neuroloc_ros.bag_scoring import (
     PREDICTION_BAG,
     PredictionBag,
     Predictions,
+    RefinementRows,
     add_bag_arguments,
     bag_camera,
     gate_settings,
@@ -38,6 +39,12 @@ from neuroloc_ros.bag_scoring import (
 )
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.node.gating import GateSettings
+from neuroloc_ros.sitemap.pipeline import (
+    RefinedLocalizer,
+    refinement_columns,
+    refinement_summary,
+    resolve_map_path,
+)
 
 T = TypeVar("T")
 
@@ -157,17 +164,20 @@ def bag_eval(
     max_gap_ms: float = 50.0,
     device: str = "cpu",
     gate: GateSettings | None = None,
+    site_map: str | Path = "none",
     progress: bool = True,
     print_table: bool = True,
 ) -> BagEvalResult:
     """Stream the bag through the model; write the report and the prediction bag into `out`.
 
     The predictions are also passed through the node's gate (`gate`, default GateSettings()) in
-    stamp order, and the report gives the accuracy before and after it.
+    stamp order, and the report gives the accuracy before and after it. With a `site_map`
+    ('auto': the model's map beside it, if there) every image is refined against it, one at a time
+    as the node does; NeuroLoc alone and retrieval over the map's keyframes become rows beside it.
     """
     from tqdm import tqdm
 
-    from neuroloc_ros.inference import Localizer, NonFiniteOutputError, uncertainty_columns
+    from neuroloc_ros.modelfile.localizer import Localizer, NonFiniteOutputError, uncertainty_columns
 
     if batch_size < 1:
         raise NeuroLocError(f"--batch-size {batch_size} must be at least 1")
@@ -187,9 +197,25 @@ def bag_eval(
     bar = tqdm(total=total, desc="bag-eval", unit="img", file=sys.stderr, disable=not progress)
     started = time.perf_counter()
     camera = bag_camera(bag, image_topic, localizer.camera)
-    stream = ImageStream(bag, image_topic, batch_size, camera.adapt)
+    map_path = resolve_map_path(site_map, Path(model))
+    refined = None if map_path is None else RefinedLocalizer(localizer, map_path)
+    rows: RefinementRows | None = None if refined is None else RefinementRows(grid)
+    stream = ImageStream(bag, image_topic, 1 if refined else batch_size, None if refined else camera.adapt)
     try:
         for batch in prefetch(stream):
+            if refined is not None and rows is not None:
+                rgb, bag_time, stamp = batch.rgb[0], batch.bag_times_ns[0], batch.stamps_ns[0]
+                located = refined.locate(rgb, camera.contract.live, camera.adapt(rgb))
+                rows.add(bag_time, stamp, located)
+                pred = located.published
+                for key, values in uncertainty_columns(pred).items():
+                    uncertainty.setdefault(key, []).extend(values.tolist())
+                predictions.add(
+                    bag_time, stamp, pred.position[0], pred.orientation_wxyz[0], pred.grid_index[0]
+                )
+                writer.write(bag_time, stamp, pred.position[0], pred.orientation_wxyz[0])
+                bar.update(1)
+                continue
             try:
                 pred = localizer.predict(batch.rgb)
             except NonFiniteOutputError as exc:
@@ -208,6 +234,8 @@ def bag_eval(
         seconds = time.perf_counter() - started
         bar.close()
         writer.close()
+        if refined is not None:
+            refined.close()
     damage = stream.damage
     if not predictions and damage is None:
         raise NeuroLocError(f"{bag}: the image topic {image_topic} has no messages")
@@ -223,6 +251,10 @@ def bag_eval(
         "damage": damage,
         "camera": camera.status(),
     }
+    if refined is not None and rows is not None:
+        meta["site_map"] = {"path": str(refined.map_path), **refined.site_map.describe()}
+        meta["refinement"] = refinement_summary(rows.results)
+        uncertainty.update({k: v.tolist() for k, v in refinement_columns(rows.results).items()})
     summary = write_outputs(
         out,
         predictions,
@@ -230,12 +262,13 @@ def bag_eval(
         skip_reason,
         grid=grid,
         scene=bag.name,
-        method=f"NeuroLoc ({meta['variant']})",
+        method=f"NeuroLoc ({meta['variant']})" + (" + site map" if refined else ""),
         meta=meta,
         max_gap_ns=round(max_gap_ms * 1e6),
         print_table=print_table,
         extra={k: np.asarray(v) for k, v in uncertainty.items()},
         gating=(gate, predictions.gate(gate, uncertainty.get("confidence"))),
+        baselines=None if rows is None else rows.baselines(),
     )
     return BagEvalResult(summary, len(predictions), seconds, writer.path, damage)
 
@@ -268,6 +301,7 @@ def _cmd_bag_eval(args: argparse.Namespace) -> int:
         max_gap_ms=args.max_gap_ms,
         device=args.device,
         gate=gate_settings(args),
+        site_map=args.map,
         progress=not args.quiet,
     )
     rate = result.frames / result.seconds if result.seconds > 0 else float("nan")

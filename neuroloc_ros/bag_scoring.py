@@ -26,11 +26,15 @@ from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.node.camera import CameraContract
 from neuroloc_ros.node.gating import GateSettings, gate_trajectory
 from neuroloc_ros.node.params import DEFAULT_INTRINSICS_TOLERANCE
+from neuroloc_ros.sitemap.localize import Refinement
+from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL, Located
 
 LOG = logging.getLogger(__name__)
 PREDICTION_TOPIC = bags.POSE_TOPIC
 DEFAULT_GT_TOPIC = bags.GT_TOPIC
 PREDICTION_BAG = "predictions"
+NEUROLOC_ALONE = "NeuroLoc alone"
+RETRIEVAL_KEYFRAMES = "retrieval (map keyframes)"
 GLOBAL_FRAME = "map"
 
 
@@ -102,6 +106,28 @@ class Predictions:
         stamps, positions, orientations, _ = self.arrays()
         scores = None if confidence is None else np.asarray(confidence, dtype=np.float64)
         return gate_trajectory(settings, stamps, positions, orientations, scores)
+
+
+@dataclass
+class RefinementRows:
+    """Per image of a refined run: NeuroLoc alone, retrieval over the map, the refinement outcome."""
+
+    grid: GridSpec
+    alone: Predictions = field(default_factory=Predictions)
+    retrieval: Predictions = field(default_factory=Predictions)
+    results: list[Refinement] = field(default_factory=list)
+
+    def add(self, bag_time_ns: int, stamp_ns: int, located: Located) -> None:
+        """One image's rows."""
+        own = located.neuroloc
+        self.alone.add(bag_time_ns, stamp_ns, own.position[0], own.orientation_wxyz[0], own.grid_index[0])
+        position, wxyz = located.retrieval
+        self.retrieval.add(bag_time_ns, stamp_ns, position, wxyz, int(self.grid.index(position[None])[0]))
+        self.results.append(located.refinement)
+
+    def baselines(self) -> dict[str, Predictions]:
+        """The rows beside the refined one."""
+        return {NEUROLOC_ALONE: self.alone, RETRIEVAL_KEYFRAMES: self.retrieval}
 
 
 class PredictionBag:
@@ -185,12 +211,14 @@ def write_outputs(
     max_gap_ns: int,
     extra: dict[str, NDArray[Any]] | None = None,
     gating: tuple[GateSettings, NDArray[np.bool_]] | None = None,
+    baselines: dict[str, Predictions] | None = None,
     print_table: bool = True,
 ) -> dict[str, Any] | None:
     """The report of the matched frames (None when metrics are skipped; pred.tum is still written).
 
     `gating` is the gate's settings and, per prediction, whether it passed: the report's meta then
-    holds the accuracy of all frames and of the kept ones.
+    holds the accuracy of all frames and of the kept ones. `baselines` are other methods'
+    predictions of the same images, in the same order (NeuroLoc alone, retrieval): their rows.
     """
     from neuroloc_ros.evaluation.metrics import format_gating, gating_summary, per_frame_errors
     from neuroloc_ros.evaluation.report import write_report, write_tum
@@ -205,7 +233,13 @@ def write_outputs(
             meta["gating"] = {"settings": settings._asdict(), **summary}
             LOG.info(format_gating(meta["gating"]))
         if len(results):
-            return write_report(out, results, scene=scene, method=method, meta=meta, print_table=print_table)
+            rows = {
+                name: frame_results(other, gt, grid, scene, max_gap_ns=max_gap_ns)[0]
+                for name, other in (baselines or {}).items()
+            }
+            return write_report(
+                out, results, scene=scene, method=method, baselines=rows, meta=meta, print_table=print_table
+            )
         skip_reason = f"no image stamp lies within {max_gap_ns / 1e6:g} ms of the ground truth on {gt.topic}"
     stamps, positions, orientations, _ = predictions.arrays()
     write_tum(out / "pred.tum", stamps, positions, orientations)
@@ -260,6 +294,13 @@ def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=50.0,
         help="ground truth match window per side (%(default)s ms)",
+    )
+    parser.add_argument(
+        "--map",
+        default=MAP_BESIDE_MODEL,
+        metavar="SITE.map",
+        help="site map to refine against: auto = MODEL.map beside the model if there (the node's "
+        "default), none = NeuroLoc alone (%(default)s)",
     )
     defaults = GateSettings()
     gating = parser.add_argument_group("gating (the node's parameters of the same names; 0 = off)")

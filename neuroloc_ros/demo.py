@@ -46,6 +46,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from neuroloc_ros.node.gating import GateSettings
     from neuroloc_ros.node.params import default_model_path
     from neuroloc_ros.replay import run_replay
+    from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL
 
     bag, model = demo_bag_path(), Path(default_model_path())
     for path, what in ((bag, "demo bag"), (model, "demo model")):
@@ -65,6 +66,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         max_gap_ms=50.0,
         quiet=args.quiet,
+        map=MAP_BESIDE_MODEL,  # models/demo.map, the node's default
         **GateSettings()._asdict(),  # the node's default gate
     )
     run_replay(replay_args)

@@ -32,6 +32,8 @@ import numpy as np
 
 from neuroloc_ros import bags
 from neuroloc_ros.bag_scoring import (
+    NEUROLOC_ALONE,
+    RETRIEVAL_KEYFRAMES,
     Predictions,
     add_bag_arguments,
     gate_settings,
@@ -40,8 +42,11 @@ from neuroloc_ros.bag_scoring import (
 )
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.gridspec import GridSpec
+from neuroloc_ros.modelfile.site_map import read_site_map
 from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
+from neuroloc_ros.sitemap.localize import Refiner
+from neuroloc_ros.sitemap.pipeline import check_site_map, resolve_map_path
 
 LOG = logging.getLogger(__name__)
 RUNNING_NODE = "neuroloc"  # the node --no-start talks to
@@ -68,6 +73,8 @@ class Received:
 
     poses: dict[int, tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict)
     rejected: set[int] = field(default_factory=set)
+    unrefined: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """NeuroLoc's own poses of frames the node refined (~/pose_unrefined)."""
     grid_index: dict[int, int] = field(default_factory=dict)
     cond: threading.Condition = field(default_factory=threading.Condition)
 
@@ -78,12 +85,20 @@ def replay_node_name() -> str:
 
 
 def replay_node_command(
-    model: Path, image_topic: str, compressed: bool, lossless: bool, gate: GateSettings, *, name: str
+    model: Path,
+    image_topic: str,
+    compressed: bool,
+    lossless: bool,
+    gate: GateSettings,
+    *,
+    name: str,
+    site_map: Path | None = None,
 ) -> list[str]:
-    """neuroloc_node's command line: name, model, transport and QoS the bag needs, frozen memory, gate."""
+    """neuroloc_node's command line: name, model and map, transport and QoS, frozen memory, gate."""
     input_name = "image/compressed" if compressed else "image"
     params: dict[str, object] = {
         "model_path": Path(model).resolve(),
+        "map_path": Path(site_map).resolve() if site_map is not None else "none",
         "input_transport": "compressed" if compressed else "raw",
         "image_qos": "reliable" if lossless else "sensor_data",
         "online_memory": False,
@@ -121,6 +136,17 @@ class LiveClient(RosClient):
             PoseStamped, f"{outputs}/pose_rejected", lambda msg: self._on_pose(msg, rejected=True), reliable
         )
         self.cells = self.node.create_subscription(Marker, f"{outputs}/grid_cell", self._on_cell, reliable)
+        self.unrefined = self.node.create_subscription(
+            PoseStamped, f"{outputs}/pose_unrefined", self._on_unrefined, reliable
+        )
+
+    def _on_unrefined(self, msg: Any) -> None:
+        p, q = msg.pose.position, msg.pose.orientation
+        with self.received.cond:
+            self.received.unrefined[bags.stamp_ns(msg)] = (
+                np.array([p.x, p.y, p.z]),
+                np.array([q.w, q.x, q.y, q.z]),
+            )
 
     def _on_pose(self, msg: Any, rejected: bool = False) -> None:
         now = time.monotonic()
@@ -268,6 +294,44 @@ def served_frames(
     return predictions, np.array(latency_ms), np.array(kept, dtype=bool)
 
 
+def map_baselines(
+    bag: Path,
+    image_topic: str,
+    predictions: Predictions,
+    received: Received,
+    *,
+    map_path: Path,
+    grid: GridSpec,
+) -> dict[str, Predictions]:
+    """NeuroLoc alone (the node's ~/pose_unrefined) and retrieval over the map, for the served frames.
+
+    A frame whose unrefined pose did not come back gets its published one (counted in the log).
+    """
+    refiner = Refiner(read_site_map(map_path))
+    wanted = set(predictions.stamps_ns)
+    images: dict[int, Any] = {}
+    for _, msg in bags.iter_messages(bag, image_topic):
+        stamp = bags.stamp_ns(msg)
+        if stamp in wanted:
+            images[stamp] = refiner.retrieve(bags.rgb_of(msg))
+    alone, retrieval, missing = Predictions(), Predictions(), 0
+    for i, stamp in enumerate(predictions.stamps_ns):
+        bag_time = predictions.bag_times_ns[i]
+        own = received.unrefined.get(stamp)
+        if own is None:
+            missing += 1
+            own = (predictions.positions[i], predictions.orientations[i])
+        alone.add(bag_time, stamp, own[0], own[1], int(grid.index(own[0][None])[0]))
+        position, wxyz = images.get(stamp, own)
+        retrieval.add(bag_time, stamp, position, wxyz, int(grid.index(position[None])[0]))
+    if missing:
+        LOG.warning(
+            "%d served frames had no ~/pose_unrefined; their NeuroLoc-alone row is the published pose",
+            missing,
+        )
+    return {NEUROLOC_ALONE: alone, RETRIEVAL_KEYFRAMES: retrieval}
+
+
 @dataclass
 class ReplayResult:
     """What a replay did: the summary (None without metrics), live statistics and damage."""
@@ -290,12 +354,19 @@ def replay(
     max_frames: int | None = None,
     max_gap_ms: float = 50.0,
     gate: GateSettings | None = None,
+    site_map: str | Path = "none",
     progress: bool = True,
 ) -> ReplayResult:
-    """Replay the bag's images through the node; write the report, live.json and node.log."""
+    """Replay the bag's images through the node; write the report, live.json and node.log.
+
+    With a `site_map` ('auto': the model's map beside it, if there) the node refines against it;
+    the report then has NeuroLoc's own poses (~/pose_unrefined) and retrieval over the map's
+    keyframes as rows beside the node's.
+    """
     from tqdm import tqdm
 
-    from neuroloc_ros.inference import Localizer, ModelFile, model_meta
+    from neuroloc_ros.modelfile.localizer import Localizer
+    from neuroloc_ros.modelfile.reader import ModelFile, model_meta
 
     gate = gate or GateSettings()
     if not rate > 0:
@@ -308,9 +379,12 @@ def replay(
     gt, skip_reason = resolve_ground_truth(bag, gt_topic)
     if next(iter(ImageSource(bag, image_topic, 1)), None) is None:
         raise NeuroLocError(f"{bag}: the image topic {image_topic} has no messages")
+    map_path = resolve_map_path(site_map, Path(model))
     if start_node:  # the model the node is to load, checked here first: one line, not the node's log
         checker = Localizer(model)
         metadata, grid = checker.metadata, checker.grid
+        if map_path is not None:
+            check_site_map(read_site_map(map_path), map_path, checker)
         del checker
     else:
         checked = ModelFile.read(model)
@@ -328,7 +402,9 @@ def replay(
     source = ImageSource(bag, image_topic, max_frames)
     try:
         if start_node:
-            command = replay_node_command(model, image_topic, compressed, lossless, gate, name=node_name)
+            command = replay_node_command(
+                model, image_topic, compressed, lossless, gate, name=node_name, site_map=map_path
+            )
             node = NodeProcess(command, env, out / "node.log")
         info = bags.first_camera_info(bag, image_topic)
         camera_info = None if info is None else info[1]
@@ -360,6 +436,11 @@ def replay(
     live["ros_domain_id"] = domain
     (out / "live.json").write_text(json.dumps(live, indent=2) + "\n")
     predictions, latency_ms, kept = served_frames(sent, client.received, grid)
+    baselines = (
+        None
+        if map_path is None
+        else map_baselines(bag, image_topic, predictions, client.received, map_path=map_path, grid=grid)
+    )
     meta = {
         **model_meta(model, metadata),
         "bag": str(bag),
@@ -377,11 +458,12 @@ def replay(
         skip_reason,
         grid=grid,
         scene=bag.name,
-        method=f"NeuroLoc ({metadata.get('variant')}, live)",
+        method=f"NeuroLoc ({metadata.get('variant')}{' + site map' if map_path else ''}, live)",
         meta=meta,
         max_gap_ns=round(max_gap_ms * 1e6),
         extra={"latency_ms": latency_ms},
         gating=(gate, kept),
+        baselines=baselines,
     )
     return ReplayResult(summary, live, source.damage)
 
@@ -442,6 +524,7 @@ def run_replay(args: argparse.Namespace) -> ReplayResult:
         max_frames=args.max_frames,
         max_gap_ms=args.max_gap_ms,
         gate=gate_settings(args),
+        site_map=args.map,
         progress=not args.quiet,
     )
     print(format_live(result.live))

@@ -12,6 +12,7 @@ from msg_adapters.camera import CameraInfoError, PinholeCamera
 from msg_adapters.pose import canonical, matrix_to_quat
 from neuroloc_ros.errors import NeuroLocError
 
+DEPTH_INVALID = 65535
 NOMINAL_FRAME_NS = 33_333_333
 """Frame spacing (30 Hz) used as the timestamp of formats that record no time."""
 
@@ -23,6 +24,7 @@ class Frame:
     Camera axes are the OpenCV/ROS optical frame (x right, y down, z forward); position in
     metres, orientation a unit quaternion w first with w >= 0. `image` is the image file, or
     the bag holding it with `bag_time_ns` (and `bag_index` among messages at that bag time).
+    `depth` is a depth image registered to it (7-Scenes: uint16 millimetres, 0 and 65535 invalid).
     """
 
     position: NDArray[np.float64]
@@ -33,6 +35,7 @@ class Frame:
     intrinsics: NDArray[np.float64] | None = None
     bag_time_ns: int | None = None
     bag_index: int = 0
+    depth: Path | None = None
 
 
 def make_frame(
@@ -87,6 +90,18 @@ class PoseDataset:
     def load_image(self, i: int) -> NDArray[np.uint8]:
         """The RGB uint8 HxWx3 image of frame i."""
         return read_image_file(self.frames[i].image)
+
+    def load_depth(self, i: int) -> NDArray[np.float32] | None:
+        """Frame i's depth in metres (H, W), NaN where invalid; None when the frame has none."""
+        path = self.frames[i].depth
+        if path is None:
+            return None
+        raw = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
+        if raw is None or raw.dtype != np.uint16:
+            raise NeuroLocError(f"{path}: not a 16-bit depth image")
+        metres = raw.astype(np.float32) / 1000.0
+        metres[(raw == 0) | (raw == DEPTH_INVALID)] = np.nan
+        return metres
 
     def positions(self) -> NDArray[np.float64]:
         """Camera positions (N, 3) in metres."""

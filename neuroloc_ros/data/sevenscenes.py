@@ -61,6 +61,7 @@ def _sequence_frames(directory: Path, name: str, intrinsics: np.ndarray) -> list
         if not image.exists() and (directory / f"{stem}.color.jpg").exists():
             image = directory / f"{stem}.color.jpg"
         number = int(stem.removeprefix("frame-"))
+        depth = directory / f"{stem}.depth.png"
         frames.append(
             make_frame(
                 matrix[:3, 3],
@@ -69,6 +70,7 @@ def _sequence_frames(directory: Path, name: str, intrinsics: np.ndarray) -> list
                 number * NOMINAL_FRAME_NS,
                 image,
                 intrinsics=intrinsics,
+                depth=depth if depth.is_file() else None,
             )
         )
     if not frames:

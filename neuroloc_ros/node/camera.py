@@ -73,6 +73,12 @@ class CameraContract:
             self._live = camera
         return ""
 
+    @property
+    def live(self) -> PinholeCamera | None:
+        """The newest valid camera_info's camera (None before one arrived)."""
+        with self._lock:
+            return self._live
+
     def apply(
         self, rgb: NDArray[np.uint8], training: PinholeCamera | None, adapt: bool, tolerance: float
     ) -> tuple[NDArray[np.uint8], CameraVerdict]:

@@ -1,7 +1,9 @@
 """Gating: which predicted poses are plausible enough to publish, as pure functions of the poses.
 
-A frame is rejected when its confidence is below `min_confidence` (models with a calibrated
-uncertainty only), or when it lies further from the last accepted pose than the robot can have
+A frame is rejected when its confidence is below `min_confidence` (frames refined against a site
+map, whose confidence comes from the PnP covariance, and a refinement's fallbacks, whose NeuroLoc
+pose is unverified and has confidence 0; models with a calibrated uncertainty; frames without a
+confidence skip the check), or when it lies further from the last accepted pose than the robot can have
 moved since: `max_jump_m + max_speed_mps * dt` metres, `max_jump_deg + max_turn_dps * dt` degrees,
 with dt the time between the two frames' stamps. Frames are ordered by stamp: one stamped before
 1970 is rejected, and one not newer than the last accepted pose (`stale`) is rejected while a
@@ -26,7 +28,7 @@ __all__ = ["Gate", "GateSettings", "Verdict", "gate_trajectory"]
 class GateSettings(NamedTuple):
     """The thresholds; a zero min_confidence, max_jump_m or max_jump_deg switches that check off."""
 
-    min_confidence: float = 0.0
+    min_confidence: float = 0.1
     max_jump_m: float = 0.5
     max_jump_deg: float = 20.0
     max_speed_mps: float = 1.0

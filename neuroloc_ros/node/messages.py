@@ -14,7 +14,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import Marker
 
 from msg_adapters.pose import compose, wxyz_to_xyzw, xyzw_to_wxyz
-from neuroloc_ros.inference import Prediction
+from neuroloc_ros.modelfile.localizer import Prediction
 from neuroloc_ros.node.camera import CameraVerdict
 from neuroloc_ros.node.params import NodeSettings, covariance_diagonal
 from neuroloc_ros.node.serving import ServingModel
@@ -170,6 +170,10 @@ def diagnostic_status(  # noqa: PLR0917 (the status's parts, in DiagnosticStatus
         "last_error": snap.last_error,
         "last_gated": snap.last_gated,
         **{f"gated_{check}": count for check, count in sorted(snap.gated_by.items())},
+        "refined": snap.refined,
+        "fallback": snap.fallback,
+        "last_fallback": snap.last_fallback,
+        **{f"fallback_{status}": count for status, count in sorted(snap.fallback_by.items())},
     }
     status.values = [KeyValue(key=k, value=str(v)) for k, v in (totals | values).items()]
     return status

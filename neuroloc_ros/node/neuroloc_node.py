@@ -35,13 +35,14 @@ from visualization_msgs.msg import Marker
 
 from msg_adapters.image import ImageConversionError, message_to_rgb
 from neuroloc_ros.errors import NeuroLocError, first_line
-from neuroloc_ros.inference import Prediction
+from neuroloc_ros.modelfile.localizer import Prediction
 from neuroloc_ros.node import messages
 from neuroloc_ros.node.camera import CameraContract, CameraVerdict
 from neuroloc_ros.node.gating import Gate
 from neuroloc_ros.node.launch_args import check_params_files
 from neuroloc_ros.node.params import (
     MODEL_PARAMETERS,
+    REFINE_PARAMETERS,
     SUBSCRIPTION_PARAMETERS,
     NodeSettings,
     ParameterSpec,
@@ -155,14 +156,20 @@ class NeuroLocNode(LifecycleNode):
                 self.get_logger().error(f"model not swapped, the old one keeps serving: {exc}")
                 return SetParametersResult(successful=False, reason=f"model not swapped: {exc}")
             with self._model_lock:
-                self._model = model
+                old, self._model = self._model, model
+            if old.refined is not None:
+                old.refined.close()
             self._announce(model, "now serving")
-        elif self._model is not None and "online_memory" in changed:
-            try:
+        else:
+            if self._model is not None and "online_memory" in changed:
+                try:
+                    with self._model_lock:
+                        self._model.localizer.set_online_memory(new.online_memory)
+                except NeuroLocError as exc:  # a frozen or ONNX file has no writable storage
+                    return SetParametersResult(successful=False, reason=str(exc))
+            if self._model is not None and self._model.refined is not None and changed & REFINE_PARAMETERS:
                 with self._model_lock:
-                    self._model.localizer.set_online_memory(new.online_memory)
-            except NeuroLocError as exc:  # a frozen or ONNX file has no writable storage
-                return SetParametersResult(successful=False, reason=str(exc))
+                    self._model.refined.set_options(new.refine_options)
         self.settings = new
         self._slot.wake()
         if self._subscription is not None and changed & SUBSCRIPTION_PARAMETERS:
@@ -203,6 +210,7 @@ class NeuroLocNode(LifecycleNode):
             "pose": publisher(PoseStamped, "~/pose", POSE_QOS),
             "pose_cov": publisher(PoseWithCovarianceStamped, "~/pose_with_covariance", LATCHED_QOS),
             "pose_rejected": publisher(PoseStamped, "~/pose_rejected", POSE_QOS),
+            "pose_unrefined": publisher(PoseStamped, "~/pose_unrefined", POSE_QOS),
             "grid_cell": publisher(Marker, "~/grid_cell", POSE_QOS),
             "grid_index": publisher(Int32, "~/grid_index", POSE_QOS),
             "initial_pose": publisher(PoseWithCovarianceStamped, "/initialpose", POSE_QOS),
@@ -230,6 +238,8 @@ class NeuroLocNode(LifecycleNode):
         """Release the publishers and the model."""
         for publisher in self._outputs.values():
             self.destroy_lifecycle_publisher(publisher)
+        if self._model is not None and self._model.refined is not None:
+            self._model.refined.close()
         self._outputs, self._model = {}, None
         return super().on_cleanup(state)
 
@@ -270,9 +280,10 @@ class NeuroLocNode(LifecycleNode):
 
     def _announce(self, model: ServingModel, what: str) -> None:
         self.get_logger().info(f"{what}: {model.path} (sha256 {model.localizer.sha256[:12]})")
+        self.get_logger().info(model.map_note)
         if model.camera is None:
             self.get_logger().info("the model records no training camera: camera_info is not checked")
-        if not model.has_uncertainty:
+        if not model.has_uncertainty and model.refined is None:
             self.get_logger().info(
                 "the model has no calibrated uncertainty: constant covariance, min_confidence unused"
             )
@@ -359,10 +370,18 @@ class NeuroLocNode(LifecycleNode):
             model = self._model
             if model is None:
                 return
-            rgb, self._camera_verdict = self._camera.apply(
+            model_rgb, self._camera_verdict = self._camera.apply(
                 rgb, model.camera, self.settings.adapt_intrinsics, self.settings.intrinsics_tolerance
             )
-            prediction = model.localizer.predict(rgb)
+            unrefined = None
+            if model.refined is None:
+                prediction = model.localizer.predict(model_rgb)
+            else:
+                located = model.refined.locate(rgb, self._camera.live, model_rgb)
+                self.stats.refinement(located.refinement.status, located.refinement.reason)
+                prediction, unrefined = located.published, located.neuroloc
+        if unrefined is not None:
+            self._publish_unrefined(msg.header.stamp, unrefined, model)
         self._publish(msg.header.stamp, prediction, model, started)
 
     # --- output -------------------------------------------------------------------------------
@@ -374,6 +393,12 @@ class NeuroLocNode(LifecycleNode):
             cached = (self.settings, model, messages.output_constants(self.settings, model))
             self._constants = cached
         return cached[2]
+
+    def _publish_unrefined(self, stamp: Any, prediction: Prediction, model: ServingModel) -> None:
+        """NeuroLoc's own pose of a frame refined against the map (before the refinement), for comparison."""
+        position, wxyz = messages.robot_pose(prediction, self._output_constants(model))
+        header = Header(stamp=stamp, frame_id=self.settings.global_frame_id)
+        self._outputs["pose_unrefined"].publish(messages.pose_msg(header, position, wxyz))
 
     def _publish(self, stamp: Any, prediction: Prediction, model: ServingModel, started: float) -> None:
         s = self.settings

@@ -8,12 +8,16 @@ has one fixed type, the type of its default: a value of another type is refused 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 from msg_adapters.image import ImageLimits
+from neuroloc_ros.modelfile.reader import FALLBACK_COVARIANCE_DIAGONAL, validation_variances
 from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.resources import bundled
+from neuroloc_ros.sitemap.localize import RefineOptions
+from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL, resolve_map_path
 
 __all__ = [
     "DEFAULT_INTRINSICS_TOLERANCE",
@@ -21,6 +25,7 @@ __all__ = [
     "MIN_RATE_HZ",
     "MODEL_COVARIANCE",
     "MODEL_PARAMETERS",
+    "REFINE_PARAMETERS",
     "SUBSCRIPTION_PARAMETERS",
     "NodeSettings",
     "ParameterSpec",
@@ -37,16 +42,25 @@ IDENTITY_EXTRINSIC = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 # pose_covariance_diagonal's value for "the model's covariance": the per-frame one of a calibrated
 # model file, else its validation RMS errors squared, else FALLBACK_COVARIANCE_DIAGONAL.
 MODEL_COVARIANCE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-# 1 m standard deviation per axis, 0.3 rad (about 17 deg) per axis.
-FALLBACK_COVARIANCE_DIAGONAL = (1.0, 1.0, 1.0, 0.09, 0.09, 0.09)
 
 # The default intrinsics_tolerance: 1 % of the image width.
 DEFAULT_INTRINSICS_TOLERANCE = 0.01
 # The lowest max_rate_hz other than 0 (no limit): a period of 1000 s, which any timer can wait.
 MIN_RATE_HZ = 1e-3
+MAX_PATH_CHARS = 4096
 
 # Parameters whose change means loading (and test-running) a model before it is swapped in.
-MODEL_PARAMETERS = frozenset({"model_path", "device", "num_threads"})
+MODEL_PARAMETERS = frozenset({"model_path", "map_path", "device", "num_threads"})
+# Parameters of the refinement, applied to the next frame.
+REFINE_PARAMETERS = frozenset(
+    {
+        "refine_candidates",
+        "refine_min_inliers",
+        "refine_ransac_error_px",
+        "refine_max_correction_m",
+        "refine_max_correction_deg",
+    }
+)
 # Parameters whose change means a new image subscription.
 SUBSCRIPTION_PARAMETERS = frozenset({"input_transport", "image_qos"})
 
@@ -69,13 +83,19 @@ def default_model_path() -> str:
 
 def parameter_specs() -> tuple[ParameterSpec, ...]:
     """Every parameter of neuroloc_node, in declaration order."""
-    limits, gate = ImageLimits(), GateSettings()
+    limits, gate, refine = ImageLimits(), GateSettings(), RefineOptions()
     return (
         ParameterSpec(
             "model_path",
             default_model_path(),
             "exported NeuroLoc model (.pt); a change is loaded and run once before it replaces the "
             "serving model",
+        ),
+        ParameterSpec(
+            "map_path",
+            MAP_BESIDE_MODEL,
+            "site map that refines the model's poses (neuroloc map build): 'auto' = the model's "
+            "map beside it (MODEL.map; none there: NeuroLoc alone), '' = refinement off",
         ),
         ParameterSpec("device", "cpu", f"inference device: {' | '.join(DEVICES)}"),
         ParameterSpec("num_threads", 0, "CPU threads for inference (0 = torch default)", (0, 256)),
@@ -131,6 +151,36 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
             "the largest difference from the training camera served as it is: how far a corner of "
             "the image moves under the warp, as a share of its width",
             (0.0, 1.0),
+        ),
+        ParameterSpec(
+            "refine_candidates",
+            refine.candidates,
+            "keyframes nearest NeuroLoc's pose whose 3D points the image is matched to",
+            (1, 1000),
+        ),
+        ParameterSpec(
+            "refine_min_inliers",
+            refine.min_inliers,
+            "PnP inliers a refined pose needs (fewer: NeuroLoc's pose, flagged as a fallback)",
+            (6, 100_000),
+        ),
+        ParameterSpec(
+            "refine_ransac_error_px",
+            refine.ransac_error_px,
+            "reprojection error (pixels) within which a match is a PnP inlier",
+            (0.1, 1000.0),
+        ),
+        ParameterSpec(
+            "refine_max_correction_m",
+            refine.max_correction_m,
+            "a refined pose further from NeuroLoc's falls back to NeuroLoc's",
+            (0.0, 1e6),
+        ),
+        ParameterSpec(
+            "refine_max_correction_deg",
+            refine.max_correction_deg,
+            "the same for the rotation",
+            (0.0, 180.0),
         ),
         ParameterSpec(
             "min_confidence",
@@ -193,6 +243,12 @@ def _choice(name: str, value: str, choices: tuple[str, ...]) -> str:
     return value
 
 
+def _string(name: str, value: Any) -> str:
+    if not isinstance(value, str) or len(value) > MAX_PATH_CHARS:
+        raise ValueError(f"{name} must be a string of at most {MAX_PATH_CHARS} characters")
+    return value.strip()
+
+
 def _finite(name: str, values: Any, length: int) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in values)
@@ -215,6 +271,7 @@ class NodeSettings:
     """Validated parameter values, as the node uses them."""
 
     model_path: str
+    map_path: str
     device: str
     num_threads: int
     global_frame_id: str
@@ -230,6 +287,11 @@ class NodeSettings:
     max_image_aspect_ratio: float
     adapt_intrinsics: bool
     intrinsics_tolerance: float
+    refine_candidates: int
+    refine_min_inliers: int
+    refine_ransac_error_px: float
+    refine_max_correction_m: float
+    refine_max_correction_deg: float
     min_confidence: float
     max_jump_m: float
     max_jump_deg: float
@@ -266,6 +328,7 @@ class NodeSettings:
             )
         return cls(
             model_path=values["model_path"],
+            map_path=_string("map_path", values["map_path"]),
             device=_choice("device", values["device"], DEVICES),
             num_threads=int(numbers["num_threads"]),
             global_frame_id=values["global_frame_id"],
@@ -281,6 +344,11 @@ class NodeSettings:
             max_image_aspect_ratio=numbers["max_image_aspect_ratio"],
             adapt_intrinsics=bool(values["adapt_intrinsics"]),
             intrinsics_tolerance=numbers["intrinsics_tolerance"],
+            refine_candidates=int(numbers["refine_candidates"]),
+            refine_min_inliers=int(numbers["refine_min_inliers"]),
+            refine_ransac_error_px=numbers["refine_ransac_error_px"],
+            refine_max_correction_m=numbers["refine_max_correction_m"],
+            refine_max_correction_deg=numbers["refine_max_correction_deg"],
             min_confidence=numbers["min_confidence"],
             max_jump_m=numbers["max_jump_m"],
             max_jump_deg=numbers["max_jump_deg"],
@@ -307,6 +375,22 @@ class NodeSettings:
         )
 
     @property
+    def refine_options(self) -> RefineOptions:
+        """The refinement's thresholds."""
+        return replace(
+            RefineOptions(),
+            candidates=self.refine_candidates,
+            min_inliers=self.refine_min_inliers,
+            ransac_error_px=self.refine_ransac_error_px,
+            max_correction_m=self.refine_max_correction_m,
+            max_correction_deg=self.refine_max_correction_deg,
+        )
+
+    def site_map_path(self) -> Path | None:
+        """The map to load (neuroloc_ros.sitemap.pipeline.resolve_map_path), None for none."""
+        return resolve_map_path(self.map_path, Path(self.model_path))
+
+    @property
     def uses_model_covariance(self) -> bool:
         """pose_covariance_diagonal asks for the model's covariance."""
         return self.pose_covariance_diagonal == MODEL_COVARIANCE
@@ -316,12 +400,4 @@ def covariance_diagonal(settings: NodeSettings, metadata: dict[str, Any]) -> tup
     """Variances for ~/pose_with_covariance: the parameter, else validation RMSE^2, else the fallback."""
     if not settings.uses_model_covariance:
         return settings.pose_covariance_diagonal
-    validation = metadata.get("validation") or {}
-    try:
-        rmse = [*validation["position_rmse_m"], *validation["orientation_rmse_rad"]]
-        variances = tuple(float(v) ** 2 for v in rmse)
-    except (KeyError, TypeError, ValueError):
-        return FALLBACK_COVARIANCE_DIAGONAL
-    if len(variances) != 6 or not all(math.isfinite(v) and v > 0 for v in variances):
-        return FALLBACK_COVARIANCE_DIAGONAL
-    return variances
+    return validation_variances(metadata)

@@ -1,18 +1,20 @@
-"""The model the node serves: loaded through Localizer, test-run once before it may serve."""
+"""The model the node serves and its site map: loaded through Localizer, test-run before it may serve."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from msg_adapters.camera import PinholeCamera
 from neuroloc_ros.errors import NeuroLocError, first_line
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.node.params import NodeSettings
+from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL, RefinedLocalizer, default_map_path
 
-__all__ = ["ServingModel", "load_model"]
+__all__ = ["ServingModel", "load_model", "load_site_map"]
 
 
 @dataclass(frozen=True)
@@ -21,6 +23,9 @@ class ServingModel:
 
     localizer: Localizer
     path: str
+    refined: RefinedLocalizer | None = None
+    map_note: str = ""
+    """What was done about a site map (said once when the model starts serving)."""
 
     @property
     def camera(self) -> PinholeCamera | None:
@@ -46,4 +51,20 @@ def load_model(settings: NodeSettings) -> ServingModel:
     except Exception as exc:  # any failure of a test run means the file cannot serve
         raise NeuroLocError(f"{settings.model_path}: test inference failed ({first_line(exc)})") from None
     localizer.set_online_memory(settings.online_memory)
-    return ServingModel(localizer, settings.model_path)
+    refined, note = load_site_map(settings, localizer)
+    return ServingModel(localizer, settings.model_path, refined, note)
+
+
+def load_site_map(settings: NodeSettings, localizer: Localizer) -> tuple[RefinedLocalizer | None, str]:
+    """The site map of settings.map_path for this model, and what to say of it; NeuroLocError if unusable."""
+    path = settings.site_map_path()
+    if path is None:
+        if settings.map_path == MAP_BESIDE_MODEL:
+            beside = default_map_path(Path(settings.model_path))
+            return None, f"no site map beside the model ({beside} not found): NeuroLoc alone, unrefined"
+        return None, "map_path is empty: refinement off, NeuroLoc alone"
+    refined = RefinedLocalizer(localizer, path, settings.refine_options)
+    site = refined.site_map
+    return refined, (
+        f"refining against site map {path} ({site.keyframes} keyframes, {site.points} points, {site.feature})"
+    )

@@ -32,6 +32,10 @@ class StatsSnapshot:
     last_error: str
     last_gated: str
     gated_by: dict[str, int] = field(default_factory=dict)
+    refined: int = 0
+    fallback: int = 0
+    fallback_by: dict[str, int] = field(default_factory=dict)
+    last_fallback: str = ""
 
 
 class NodeStats:
@@ -50,6 +54,8 @@ class NodeStats:
             "worker_restarts": 0,
         }
         self._gated_by: Counter[str] = Counter()
+        self._refinement: Counter[str] = Counter()
+        self.last_fallback = ""
         self._window_start = time.monotonic()
         self._window_received = 0
         self._window_failed = 0
@@ -78,6 +84,13 @@ class NodeStats:
             self._totals["gated"] += 1
             self._gated_by[check] += 1
             self.last_gated = reason
+
+    def refinement(self, status: str, reason: str) -> None:
+        """A frame's refinement outcome: `refined`, or the fallback's status and reason."""
+        with self._lock:
+            self._refinement[status] += 1
+            if reason:
+                self.last_fallback = f"{status}: {reason}"
 
     def camera_info_rejected(self, reason: str) -> None:
         """A CameraInfo that was ignored (the last good one stays)."""
@@ -123,6 +136,10 @@ class NodeStats:
                 last_error=self.last_error,
                 last_gated=self.last_gated,
                 gated_by=dict(self._gated_by),
+                refined=self._refinement["refined"],
+                fallback=sum(n for k, n in self._refinement.items() if k != "refined"),
+                fallback_by={k: n for k, n in self._refinement.items() if k != "refined"},
+                last_fallback=self.last_fallback,
             )
             self._window_start, self._window_received, self._window_latencies = now, 0, []
             self._window_failed = self._window_worker_restarts = 0

@@ -90,6 +90,7 @@ class _Keyframes:
     frames_K: NDArray[np.int64]
     features: list[LocalFeatures]
     thumbnails_KT: NDArray[np.float32]
+    depths: list[NDArray[np.float32] | None] | None
 
     def triangulate(self, subset: NDArray[np.int64], progress: bool, desc: str) -> Points:
         """The points of the keyframes `subset` (indices into this build's keyframes)."""
@@ -103,6 +104,7 @@ class _Keyframes:
             norm=make_extractor(self.options.feature, 1).norm,
             options=self.options.triangulation,
             progress=bar.update,
+            depths=None if self.depths is None else [self.depths[i] for i in subset.tolist()],
         )
         bar.close()
         return points
@@ -184,18 +186,27 @@ def _calibrate(
 
 
 def _features(
-    dataset: PoseDataset, keyframes: NDArray[np.int64], options: MapOptions, progress: bool
-) -> tuple[list[LocalFeatures], NDArray[np.float32]]:
+    dataset: PoseDataset, frames: NDArray[np.int64], options: MapOptions, progress: bool
+) -> tuple[list[LocalFeatures], NDArray[np.float32], list[NDArray[np.float32] | None] | None]:
+    """Each keyframe's local features, thumbnail and (where the dataset has depth) keypoint depths."""
     extractor = make_extractor(options.feature, options.max_features)
-    features, thumbs = [], []
-    bar = _bar(len(keyframes), f"{options.feature} features", progress)
-    for i in keyframes.tolist():
+    features, thumbs, depths = [], [], []
+    bar = _bar(len(frames), f"{options.feature} features", progress)
+    for i in frames.tolist():
         rgb = dataset.load_image(i)
-        features.append(extractor.extract(to_grey(rgb)))
+        found = extractor.extract(to_grey(rgb))
+        features.append(found)
         thumbs.append(thumbnail(rgb))
+        depth = dataset.load_depth(i)
+        if depth is not None and depth.shape == rgb.shape[:2]:
+            cols, rows = np.rint(found.keypoints_N2).astype(int).T
+            depths.append(depth[rows.clip(0, depth.shape[0] - 1), cols.clip(0, depth.shape[1] - 1)])
+        else:
+            depths.append(None)
         bar.update(1)
     bar.close()
-    return features, np.stack(thumbs).astype(np.float32)
+    any_depth = any(d is not None for d in depths)
+    return features, np.stack(thumbs).astype(np.float32), depths if any_depth else None
 
 
 def build_site_map(
@@ -221,8 +232,10 @@ def build_site_map(
         raise NeuroLocError(
             f"{dataset.root}: the frames' poses give {len(frames)} keyframe; a map needs two or more"
         )
-    features, thumbs = _features(dataset, frames, options, progress)
-    keyframes = _Keyframes(dataset, localizer, camera, options, file_sha256(model), frames, features, thumbs)
+    features, thumbs, depths = _features(dataset, frames, options, progress)
+    keyframes = _Keyframes(
+        dataset, localizer, camera, options, file_sha256(model), frames, features, thumbs, depths
+    )
     _, tail = dataset.tail_split(options.holdout)
     head = np.flatnonzero(~np.isin(frames, tail))
     calibration: dict[str, float] = {"position_scale": 1.0, "rotation_scale": 1.0}

@@ -149,6 +149,11 @@ class Refiner:
         similar = np.argsort(-(self._thumbnails @ thumbnail(rgb)), kind="stable")[: o.retrieval_candidates]
         return np.asarray(list(dict.fromkeys([*near.tolist(), *similar.tolist()])), dtype=np.int64)
 
+    def retrieve(self, rgb: NDArray[np.uint8]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The retrieval baseline over the map: the pose of the keyframe nearest in thumbnail."""
+        nearest = int(np.argmax(self._thumbnails @ thumbnail(rgb)))
+        return self._positions[nearest], self.map.arrays["keyframe_orientation_K4"][nearest]
+
     def refine(
         self,
         rgb: NDArray[np.uint8],

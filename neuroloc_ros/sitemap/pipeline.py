@@ -25,6 +25,7 @@ from neuroloc_ros.modelfile.site_map import MAP_SUFFIX, SiteMap, read_site_map
 from neuroloc_ros.sitemap.localize import FALLBACKS, REFINED, Refinement, RefineOptions, Refiner
 
 __all__ = [
+    "MAP_BESIDE_MODEL",
     "Located",
     "RefinedLocalizer",
     "check_site_map",
@@ -32,15 +33,36 @@ __all__ = [
     "published",
     "refinement_columns",
     "refinement_summary",
+    "resolve_map_path",
 ]
 
 MAX_CAMERA_DIFFERENCE = 0.01
 """Largest camera difference (share of the image width, msg_adapters.camera) between map and model."""
 
 
+MAP_BESIDE_MODEL = "auto"
+"""The map argument's value for "the map that belongs to the model": MODEL.map beside it, if there."""
+NO_MAP = ("", "none")
+
+
 def default_map_path(model: Path) -> Path:
     """The map that belongs to a model file: beside it, with the suffix `.map` (models/demo.map)."""
     return Path(model).with_suffix(MAP_SUFFIX)
+
+
+def resolve_map_path(value: str | Path, model: Path) -> Path | None:
+    """The map to load for a `map_path` / `--map` value; None for no map.
+
+    'auto': MODEL.map beside the model if it is there; '' or 'none': no map; anything else: that
+    path, which then has to be a site map.
+    """
+    text = str(value).strip()
+    if text in NO_MAP:
+        return None
+    if text == MAP_BESIDE_MODEL:
+        beside = default_map_path(model)
+        return beside if beside.is_file() else None
+    return Path(text)
 
 
 def check_site_map(site_map: SiteMap, path: Path, localizer: Localizer) -> None:
@@ -65,6 +87,8 @@ class Located:
     neuroloc: Prediction
     refinement: Refinement
     published: Prediction
+    retrieval: tuple[NDArray[np.float64], NDArray[np.float64]]
+    """The retrieval baseline over the map's keyframes (position, w-first quaternion)."""
 
 
 class RefinedLocalizer:
@@ -110,7 +134,12 @@ class RefinedLocalizer:
         refinement = self.refiner.refine(
             rgb, prediction.position[0], prediction.orientation_wxyz[0], camera, extracted
         )
-        return Located(prediction, refinement, published(prediction, refinement, self.localizer))
+        return Located(
+            prediction,
+            refinement,
+            published(prediction, refinement, self.localizer),
+            self.refiner.retrieve(rgb),
+        )
 
 
 def published(prediction: Prediction, refinement: Refinement, localizer: Localizer) -> Prediction:

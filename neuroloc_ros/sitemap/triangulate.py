@@ -4,7 +4,9 @@ Each keyframe is matched to its nearest keyframes by pose; a match is kept when 
 in front of both cameras at a triangulation angle of at least `min_angle_deg` and reproject
 within `max_error_px` in both. Matches that chain through several keyframes become one track:
 one 3D point (the mean of its pairs' triangulations, checked again in every view) with one
-descriptor (the mean of its SIFT descriptors; the bitwise majority of ORB ones).
+descriptor (the mean of its SIFT descriptors; the bitwise majority of ORB ones). Where the dataset
+has depth (7-Scenes), a keypoint in no track but with a valid depth becomes a point of its own
+keyframe, back-projected from the depth: a map of a few frames far apart still has points.
 """
 
 from __future__ import annotations
@@ -114,8 +116,13 @@ def triangulate_keyframes(
     norm: int,
     options: TriangulationOptions,
     progress: Callable[[int], None] | None = None,
+    depths: Sequence[NDArray[np.float32] | None] | None = None,
 ) -> Points:
-    """The tracks of all keyframes: matched pairwise with their pose neighbours, merged, checked."""
+    """The tracks of all keyframes: matched pairwise with their pose neighbours, merged, checked.
+
+    `depths` (per keyframe: each keypoint's depth in metres, NaN where unknown) adds the
+    back-projected points of keypoints that are in no track.
+    """
     offsets = np.concatenate([[0], np.cumsum([len(f) for f in features])]).astype(np.int64)
     forest = _UnionFind(int(offsets[-1]))
     axes = optical_axes(orientations_K4)
@@ -154,7 +161,7 @@ def triangulate_keyframes(
             counts[nb] += 1
         if progress is not None:
             progress(1)
-    return _tracks(
+    tracks = _tracks(
         features,
         forest=forest,
         offsets=offsets,
@@ -165,6 +172,52 @@ def triangulate_keyframes(
         k=k,
         norm=norm,
         options=options,
+    )
+    if depths is None:
+        return tracks
+    return _with_depth_points(
+        tracks,
+        features=features,
+        depths=depths,
+        in_track=counts > 0,
+        offsets=offsets,
+        positions_K3=positions_K3,
+        orientations_K4=orientations_K4,
+        k=k,
+    )
+
+
+def _with_depth_points(
+    tracks: Points,
+    *,
+    features: Sequence[LocalFeatures],
+    depths: Sequence[NDArray[np.float32] | None],
+    in_track: NDArray[np.bool_],
+    offsets: NDArray[np.int64],
+    positions_K3: NDArray[np.float64],
+    orientations_K4: NDArray[np.float64],
+    k: NDArray[np.float64],
+) -> Points:
+    xyz, descriptors, keyframes = [tracks.xyz_P3], [tracks.descriptors_PD], [tracks.observation_keyframe_O]
+    for i, depth in enumerate(depths):
+        if depth is None:
+            continue
+        free = ~in_track[offsets[i] : offsets[i + 1]] & np.isfinite(depth) & (depth > 0)
+        pixels = features[i].keypoints_N2[free].astype(np.float64)
+        rays = np.c_[(pixels - k[:2, 2]) / np.array([k[0, 0], k[1, 1]]), np.ones(len(pixels))]
+        r_cw, t_cw = camera_from_world(positions_K3[i], orientations_K4[i])
+        xyz.append((rays * depth[free][:, None] - t_cw) @ r_cw)
+        descriptors.append(features[i].descriptors_ND[free])
+        keyframes.append(np.full(len(pixels), i, dtype=np.int32))
+    points = np.concatenate(xyz)
+    start = len(tracks)
+    return Points(
+        xyz_P3=points,
+        descriptors_PD=np.concatenate(descriptors),
+        observation_point_O=np.r_[
+            tracks.observation_point_O, np.arange(start, len(points), dtype=np.int32)
+        ].astype(np.int32),
+        observation_keyframe_O=np.concatenate(keyframes).astype(np.int32),
     )
 
 
