@@ -19,7 +19,7 @@ from rosbags.rosbag2.storage_mcap import McapReader
 
 from msg_adapters.image import ImageConversionError, message_to_rgb
 from msg_adapters.pose import canonical, xyzw_to_wxyz
-from neuroloc_ros.bags.salvage import CutMcapReader, mcap_file
+from neuroloc_ros.bags.salvage import CutBeforeTopicsError, CutMcapReader, mcap_file
 from neuroloc_ros.bags.types import (
     CAMERA_INFO,
     IMAGE_TYPES,
@@ -79,7 +79,8 @@ def _cut_mcap(path: Path) -> McapReader | CutMcapReader | None:
     """The bag's mcap file read without metadata.yaml, or None when it has no one mcap file.
 
     Whole when the file is intact (only metadata.yaml was unreadable), else its intact part (a
-    cut-off recording, whose damage raises while reading).
+    cut-off recording, whose damage raises while reading, read up to the cut even inside a chunk).
+    An mcap file cut off before its first topic raises NeuroLocError saying so.
     """
     file = mcap_file(path)
     if file is None:
@@ -93,6 +94,8 @@ def _cut_mcap(path: Path) -> McapReader | CutMcapReader | None:
         return whole
     try:
         return CutMcapReader(file)
+    except CutBeforeTopicsError as exc:
+        raise NeuroLocError(f"{path}: not a readable ROS 2 bag ({exc})") from None
     except _BAG_ERRORS:
         return None
 
