@@ -2,6 +2,8 @@
 
 import fcntl
 import os
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -100,7 +102,7 @@ def ros_domain_module() -> Iterator[int]:
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An untrained exported model (neuroloc, resnet18, D = 64, 64 x 64 input), made once per session."""
-    from neuroloc_ros.export import export_untrained
+    from neuroloc_ros.modelfile.build import export_untrained
 
     out = tmp_path_factory.mktemp("tiny_model") / "tiny.pt"
     return export_untrained(out, variant="neuroloc", backbone="resnet18", feat_dim=64, input_size=64)
@@ -125,7 +127,8 @@ def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -
 
     import torch
 
-    from neuroloc_ros.export import METADATA_FILE, read_metadata, weights_sha256
+    from neuroloc_ros.modelfile.contract import METADATA_FILE, weights_sha256
+    from neuroloc_ros.modelfile.reader import read_metadata
 
     folder = tmp_path_factory.mktemp("damaged")
     out = {}
@@ -150,3 +153,24 @@ def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -
     module = torch.jit.load(str(tiny_model))
     torch.jit.save(module, str(out["no_input_size"]), _extra_files={METADATA_FILE: json.dumps(metadata)})
     return out
+
+
+@pytest.fixture(scope="session")
+def map_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A rendered room at 320 x 240: two training sequences and one test sequence of 40 frames."""
+    from neuroloc_ros.synth.generate import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("sitemap") / "scene"
+    generate(SynthConfig(seed=4, frames=40, width=320, height=240), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def built(map_scene: Path, tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """`neuroloc map build` of map_scene's training split for tiny_model: (map path, its output)."""
+    out = tmp_path_factory.mktemp("maps") / "scene.map"
+    command = [sys.executable, "-m", "neuroloc_ros.cli", "map", "build", "7scenes", str(map_scene)]
+    command += ["--model", str(tiny_model), "-o", str(out), "--quiet"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 0, result.stderr
+    return out, result.stdout

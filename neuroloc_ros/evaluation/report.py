@@ -70,7 +70,7 @@ def write_report(
     _write_csv(out_dir / "per_frame.csv", result, baselines or {})
     write_tum(out_dir / "pred.tum", result.timestamps_ns, result.pred_position, result.pred_orientation)
     write_tum(out_dir / "gt.tum", result.timestamps_ns, result.true_position, result.true_orientation)
-    _plot(out_dir / "report.png", result, f"{method} on {scene}")
+    _plot(out_dir / "report.png", result, f"{method} on {scene}", baselines or {})
     table = format_table(summary)
     (out_dir / "table.txt").write_text(table + "\n")
     if print_table:
@@ -172,7 +172,8 @@ def summarize_uncertainty(result: FrameResults) -> dict[str, Any] | None:
     return uncertainty_summary(result.extra, position_err, rotation_err)
 
 
-def _plot(path: Path, result: FrameResults, title: str) -> None:
+def _plot(path: Path, result: FrameResults, title: str, baselines: Mapping[str, FrameResults]) -> None:
+    """Trajectory (the method and its first baseline) and per-frame errors (every method)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -187,6 +188,8 @@ def _plot(path: Path, result: FrameResults, title: str) -> None:
     top = fig.add_subplot(grid[:, 0])
     top.plot(result.true_position[:, a], result.true_position[:, b], "k.-", ms=3, lw=0.6, label="true")
     top.plot(result.pred_position[:, a], result.pred_position[:, b], "r.", ms=3, alpha=0.6, label="predicted")
+    for name, frames in list(baselines.items())[:1]:
+        top.plot(frames.pred_position[:, a], frames.pred_position[:, b], "b.", ms=2, alpha=0.35, label=name)
     top.set_xlabel(f"{'xyz'[a]} (m)")
     top.set_ylabel(f"{'xyz'[b]} (m)")
     top.set_aspect("equal", adjustable="datalim")
@@ -198,8 +201,12 @@ def _plot(path: Path, result: FrameResults, title: str) -> None:
         ((position_err, "translation error (m)"), (rotation_err, "rotation error (deg)"))
     ):
         ax = fig.add_subplot(grid[row, 1])
-        ax.plot(frames, values, lw=0.8)
+        ax.plot(frames, values, lw=0.8, label="this method")
         ax.axhline(float(np.median(values)), color="gray", ls="--", lw=0.8, label="median")
+        for name, other in baselines.items():
+            ax.plot(frames, per_frame_errors(other)[row], lw=0.6, alpha=0.6, label=name)
+        if baselines:
+            ax.set_yscale("log")
         for x in changes:
             ax.axvline(x, color="k", lw=0.5, alpha=0.4)
         ax.set_ylabel(label)
