@@ -3,7 +3,7 @@
 import argparse
 import importlib
 
-BENCH_MODULES = ("model", "synth", "bag", "node", "train", "soak")
+BENCH_MODULES = ("model", "synth", "bag", "node", "refine", "train", "soak")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
