@@ -138,8 +138,8 @@ def _table(r: dict[str, Any]) -> str:
             f"refined path (as node)  p50 {r['locate_ms_p50']:.1f}  p90 {r['locate_ms_p90']:.1f} ms "
             f"(p90 goal <= 60 ms); {r['locate_ratio']:.2f} x the bare model",
             f"map                     {r['map_mb']:.1f} MB, {r['map_keyframes']} keyframes, "
-            f"{r['map_points']} points, loads in {r['map_load_s']:.2f} s (goal <= 2 s); {r['map_mb_per_1000_keyframes']:.1f} MB per "
-            "1,000 keyframes (goal <= 50)",
+            f"{r['map_points']} points, loads in {r['map_load_s']:.2f} s (goal <= 2 s); "
+            f"{r['map_mb_per_1000_keyframes']:.1f} MB per 1,000 keyframes (goal <= 50)",
         ]
     )
 
