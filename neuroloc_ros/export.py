@@ -1,9 +1,9 @@
-"""Export of a NeuroLoc model with its metadata, and the `export` / `info` commands.
+"""The `neuroloc export` and `neuroloc info` commands, over the model-file wing neuroloc_ros.modelfile.
 
-The saved module is neuroloc_ros.model.exported.ExportedNeuroLoc (uint8 RGB in, metric pose out);
-its metadata travels as JSON in the TorchScript extra file `metadata.json`. `neuroloc export`
-freezes it for inference (neuroloc_ros.freezing); `--format onnx` writes an ONNX file instead
-(neuroloc_ros.onnx_export), `--precision int8` a quantized one (neuroloc_ros.quantize).
+`export` writes a checkpoint (or random weights) as one model file: TorchScript frozen for
+inference by default, ONNX with `--format onnx`, int8 with `--precision int8` (calibrated on
+training images picked here). `info` prints a file's metadata. torch is imported where it is
+used, so `neuroloc --help` and `info` stay quick.
 """
 
 from __future__ import annotations
@@ -11,306 +11,39 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
-import zipfile
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from neuroloc_ros import __version__
-from neuroloc_ros.errors import NeuroLocError, first_line
+from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.model.config import BACKBONES, VARIANTS, ModelConfig
+from neuroloc_ros.modelfile.contract import FILE_FORMATS, ONNX_INPUTS, PRECISIONS, ExportOptions, is_onnx_path
 
-if TYPE_CHECKING:  # torch is imported where it is used, so `neuroloc --help` and `info` stay quick
+if TYPE_CHECKING:
     import numpy as np
-    from torch import nn
 
-    from neuroloc_ros.checkpoint import Checkpoint, PoseStats
-    from neuroloc_ros.gridspec import GridSpec
-    from neuroloc_ros.model.exported import ExportedNeuroLoc
-    from neuroloc_ros.model.network import NeuroLocNet
-
-FORMAT = "neuroloc_ros/torchscript/1"
-METADATA_FILE = "metadata.json"
-PRECISIONS = ("fp32", "bf16", "int8")
-FILE_FORMATS = ("torchscript", "onnx")
-ONNX_INPUTS = ("uint8-rgb", "nchw-float")
-UNTRAINED_BOX = ((-5.3, -5.3, -1.3), (4.7, 4.7, 0.7))
-"""10 x 10 x 2 m about the origin, shifted by 0.3 m so that no boundary of its 40 cells (5 x 8 x 1) passes
-through the origin, where an untrained network's positions fall (a boundary there would make the
-grid index flip with rounding)."""
+__all__ = ["calibration_images", "cli_options", "register"]
 
 
-@dataclass(frozen=True)
-class ExportOptions:
-    """How the file is written; the defaults are the Python API's (an unfrozen TorchScript file).
+def calibration_images(fmt: str, root: str | Path, frames: int) -> tuple[list[np.ndarray], dict[str, Any]]:
+    """`frames` training images of a dataset, evenly spread over its train split, and their description."""
+    import numpy as np
 
-    `neuroloc export` freezes by default (`cli_options`). `online_memory` keeps a frozen file's
-    Hebbian storage writable (an unfrozen file's always is). `calibration` holds the uint8 RGB
-    training images an int8 file is calibrated on, `calibration_source` what the metadata says of
-    them.
-    """
+    from neuroloc_ros.data import open_dataset
+    from neuroloc_ros.modelfile.int8 import MIN_CALIBRATION_FRAMES
 
-    file_format: str = "torchscript"
-    frozen: bool = False
-    online_memory: bool = False
-    onnx_input: str = "uint8-rgb"
-    calibration: list[np.ndarray] | None = None
-    calibration_source: dict[str, Any] | None = None
-
-
-def weights_sha256(module: nn.Module) -> str:
-    """sha256 over the state dict (names in order and raw tensor bytes)."""
-    from neuroloc_ros.freezing import tensors_sha256
-
-    return tensors_sha256(sorted(module.state_dict().items()))
-
-
-def build_exported(
-    net: NeuroLocNet,
-    cfg: ModelConfig,
-    *,
-    normalization: dict[str, list[float]],
-    pose_stats: PoseStats,
-    grid: GridSpec,
-    precision: str = "fp32",
-    uncertainty: dict[str, list[float]] | None = None,
-) -> ExportedNeuroLoc:
-    """Wrap an eager network (put into eval mode; cast for bf16) for scripting."""
-    import torch
-
-    from neuroloc_ros.model.exported import ExportedNeuroLoc
-
-    if precision not in PRECISIONS:
-        raise NeuroLocError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
-    net.eval()  # int8 starts from the float32 module (neuroloc_ros.quantize)
-    if precision == "bf16":
-        net = net.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
-        if net.hebbian is not None:
-            net.hebbian.float()  # the storage computes in float32 (neuroloc_ros.model.hebbian)
-    return ExportedNeuroLoc(
-        net,
-        input_size=cfg.input_size,
-        image_mean=normalization["mean"],
-        image_std=normalization["std"],
-        pose_mean=pose_stats.mean,
-        pose_std=pose_stats.std,
-        grid=grid,
-        bf16=precision == "bf16",
-        uncertainty=uncertainty,
-    )
-
-
-def write_atomically(out: Path, save: Callable[[Path], None]) -> Path:
-    """Call save(tmp) on a temporary file beside `out`, then rename it to `out` (never half a file)."""
-    out = Path(out)
-    if out.is_dir():
-        raise NeuroLocError(f"{out}: is a directory, not a model file to write")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=out.parent, prefix=f".{out.name}.", delete=False) as handle:
-        tmp = Path(handle.name)
-    try:
-        save(tmp)
-        tmp.replace(out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return out
-
-
-def _write(
-    module: ExportedNeuroLoc, metadata: dict[str, Any], out: Path, options: ExportOptions | None = None
-) -> Path:
-    """Write `module` with `metadata` in the format and form that `options` ask for."""
-    options = options or ExportOptions()
-    if options.file_format == "onnx":
-        from neuroloc_ros.onnx_export import write_onnx
-
-        return write_onnx(module, metadata, out, options)
-    if metadata.get("precision") == "int8":
-        raise NeuroLocError("precision int8 is written as an ONNX file (--format onnx)")
-    return write_torchscript(module, metadata, out, options)
-
-
-def write_torchscript(
-    module: ExportedNeuroLoc, metadata: dict[str, Any], out: Path, options: ExportOptions
-) -> Path:
-    """The TorchScript file, frozen or not; the metadata says which and whether it can write its storage."""
-    import torch
-
-    if Path(out).is_dir():
-        raise NeuroLocError(f"{out}: is a directory, not a model file to write")
-    if options.frozen:
-        from neuroloc_ros.freezing import freeze_for_inference, frozen_weights_sha256
-
-        scripted = freeze_for_inference(module, online_memory=options.online_memory)
-        sha = frozen_weights_sha256(scripted)
-    else:
-        scripted = torch.jit.script(module)
-        sha = weights_sha256(module.net)
-    metadata = {**metadata, "format": FORMAT, "package_version": __version__}
-    metadata["frozen"] = options.frozen
-    metadata["online_memory"] = options.online_memory or not options.frozen
-    metadata["weights_sha256"] = sha
-    extra = {METADATA_FILE: json.dumps(metadata, indent=2)}
-    return write_atomically(out, lambda tmp: torch.jit.save(scripted, str(tmp), _extra_files=extra))
-
-
-def _export(
-    net: NeuroLocNet,
-    cfg: ModelConfig,
-    out: Path,
-    *,
-    precision: str,
-    normalization: dict[str, list[float]],
-    pose_stats: PoseStats,
-    grid: GridSpec,
-    dataset: dict[str, Any],
-    validation: dict[str, Any] | None,
-    uncertainty: dict[str, list[float]] | None = None,
-    options: ExportOptions | None = None,
-) -> Path:
-    module = build_exported(
-        net,
-        cfg,
-        normalization=normalization,
-        pose_stats=pose_stats,
-        grid=grid,
-        precision=precision,
-        uncertainty=uncertainty,
-    )
-    metadata = {
-        "variant": cfg.variant,
-        "backbone": cfg.backbone,
-        "feat_dim": cfg.feat_dim,
-        "input_size": cfg.input_size,
-        "precision": precision,
-        "trained": bool(dataset),
-        "model_config": cfg.to_dict(),
-        "normalization": normalization,
-        "pose_stats": pose_stats.to_dict(),
-        "grid": grid.to_dict(),
-        "dataset": dataset,
-        "camera": dataset.get("camera"),
-        "validation": validation,
-        "uncertainty": uncertainty,
-    }
-    return _write(module, metadata, out, options)
-
-
-def export_checkpoint(
-    ckpt: Checkpoint,
-    out: Path,
-    precision: str = "fp32",
-    *,
-    source: str = "checkpoint",
-    options: ExportOptions | None = None,
-) -> Path:
-    """Write the model file of a trained checkpoint; `source` names it in error messages."""
-    from neuroloc_ros.gridspec import GridSpec
-    from neuroloc_ros.model.network import build_model
-
-    cfg = ModelConfig.from_dict(ckpt.model_config)
-    net = build_model(cfg)
-    try:
-        net.load_state_dict(ckpt.state_dict)
-    except RuntimeError as exc:
+    if frames < MIN_CALIBRATION_FRAMES:
         raise NeuroLocError(
-            f"{source}: weights do not fit a {cfg.variant}/{cfg.backbone} model ({first_line(exc)})"
-        ) from None
-    return _export(
-        net,
-        cfg,
-        out,
-        precision=precision,
-        normalization=ckpt.normalization,
-        pose_stats=ckpt.pose_stats,
-        grid=GridSpec.from_dict(ckpt.grid),
-        dataset=ckpt.dataset,
-        validation=ckpt.validation,
-        uncertainty=ckpt.uncertainty,
-        options=options,
-    )
-
-
-def untrained_grid() -> GridSpec:
-    """A 10 x 10 x 2 m box around the origin in 40 cells, for models without a dataset."""
-    from neuroloc_ros.gridspec import GridSpec
-
-    return GridSpec.from_positions(UNTRAINED_BOX, cells=40, margin=0.0)
-
-
-def export_untrained(
-    out: Path,
-    *,
-    variant: str = "neuroloc",
-    backbone: str = "resnet34",
-    feat_dim: int = 2048,
-    input_size: int = 256,
-    precision: str = "fp32",
-    seed: int = 0,
-    options: ExportOptions | None = None,
-    uncertainty: dict[str, list[float]] | None = None,
-) -> Path:
-    """Write a model file with random weights (pose stats mean 0 / std 1), for tests and benches.
-
-    `uncertainty`: a calibration (coefficients and tau) to export the uncertainty outputs with.
-    """
-    import torch
-
-    from neuroloc_ros.checkpoint import PoseStats, default_normalization
-    from neuroloc_ros.model.network import build_model
-
-    cfg = ModelConfig(variant=variant, backbone=backbone, feat_dim=feat_dim, input_size=input_size)
-    torch.manual_seed(seed)
-    net = build_model(cfg)
-    return _export(
-        net,
-        cfg,
-        out,
-        precision=precision,
-        normalization=default_normalization(),
-        pose_stats=PoseStats(),
-        grid=untrained_grid(),
-        dataset={},
-        validation=None,
-        options=options,
-        uncertainty=uncertainty,
-    )
-
-
-def is_onnx_path(path: Path) -> bool:
-    """Whether a model file is ONNX (by its suffix, `.onnx`) rather than TorchScript."""
-    return Path(path).suffix.lower() == ".onnx"
-
-
-def read_metadata(path: Path) -> dict[str, Any]:
-    """The metadata of an exported file (read from the archive, without loading the model)."""
-    path = Path(path)
-    if path.is_dir():
-        raise NeuroLocError(f"{path}: is a directory, not a model file")
-    if not path.is_file():
-        raise NeuroLocError(f"{path}: no such model file")
-    if is_onnx_path(path):
-        from neuroloc_ros.onnx_export import read_onnx_metadata
-
-        return read_onnx_metadata(path)
-    try:
-        with zipfile.ZipFile(path) as archive:
-            names = [n for n in archive.namelist() if n.endswith(f"/extra/{METADATA_FILE}")]
-            if not names:
-                raise NeuroLocError(
-                    f"{path}: not a NeuroLoc model (TorchScript file without {METADATA_FILE})"
-                )
-            metadata = json.loads(archive.read(names[0]))
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
-        raise NeuroLocError(f"{path}: not a TorchScript file (corrupt or truncated: {exc})") from None
-    except (ValueError, zipfile.LargeZipFile) as exc:
-        raise NeuroLocError(f"{path}: unreadable metadata ({exc})") from None
-    if not isinstance(metadata, dict) or metadata.get("format") != FORMAT:
-        raise NeuroLocError(f"{path}: not a NeuroLoc model (metadata format is not {FORMAT!r})")
-    return metadata
+            f"--calibration-frames {frames}: int8 calibration needs at least {MIN_CALIBRATION_FRAMES} frames"
+        )
+    dataset = open_dataset(fmt, root, "train")
+    if len(dataset) < MIN_CALIBRATION_FRAMES:
+        raise NeuroLocError(
+            f"{root}: only {len(dataset)} training frames; int8 calibration needs at least "
+            f"{MIN_CALIBRATION_FRAMES}"
+        )
+    picked = np.unique(np.linspace(0, len(dataset) - 1, min(frames, len(dataset))).round().astype(int))
+    images = [dataset.load_image(int(i)) for i in picked]
+    return images, {"format": fmt, "root": str(root), "split": "train", "frames": len(images)}
 
 
 def cli_options(args: argparse.Namespace) -> ExportOptions:
@@ -335,8 +68,6 @@ def cli_options(args: argparse.Namespace) -> ExportOptions:
         )
     images, source = None, None
     if args.calibration is not None:
-        from neuroloc_ros.quantize import calibration_images
-
         images, source = calibration_images(*args.calibration, frames=args.calibration_frames)
     return ExportOptions(
         file_format=file_format,
@@ -352,6 +83,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.untrained == (args.checkpoint is not None):
         raise NeuroLocError("export: give either CHECKPOINT or --untrained")
     options = cli_options(args)
+    from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained
+
     if args.untrained:
         out = export_untrained(
             args.output,
@@ -386,6 +119,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
+    from neuroloc_ros.modelfile.reader import read_metadata
+
     print(json.dumps(read_metadata(args.model), indent=2))
     return 0
 

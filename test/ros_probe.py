@@ -18,7 +18,7 @@ from visualization_msgs.msg import Marker
 
 from msg_adapters.image import rgb_to_compressed, rgb_to_image
 from msg_adapters.pose import quat_to_matrix, xyzw_to_wxyz
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.ros_client import NodeProcess, RosClient, node_command
 
 EXTRINSIC = [0.1, -0.2, 0.3, 0.0, 0.0, 0.38268343, 0.92387953]  # 45 deg about z

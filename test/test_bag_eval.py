@@ -9,7 +9,7 @@ import pytest
 from neuroloc_ros import bags
 from neuroloc_ros.cli import main
 from neuroloc_ros.data import bag as bag_dataset
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.localizer import Localizer
 
 T0 = 1_700_000_000_000_000_000
 PERIOD = 100_000_000

@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from neuroloc_ros.bench import bag as bench_bag
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.localizer import Localizer
 
 
 def test_the_sides_take_turns_going_first_and_each_round_has_its_ratio(monkeypatch, tmp_path):

@@ -14,7 +14,7 @@ from sensor_msgs.msg import CameraInfo
 
 from msg_adapters.camera import CameraInfoError, PinholeCamera, camera_difference, warp_to_camera
 from msg_adapters.pose import rotation_error_deg
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.node.camera import CameraContract
 from neuroloc_ros.synth.generate import SynthConfig, plan
 from neuroloc_ros.synth.render import Renderer

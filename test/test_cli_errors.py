@@ -35,7 +35,8 @@ def bad(tmp_path_factory: pytest.TempPathFactory, damaged_models: dict[str, Path
     import torch
 
     from neuroloc_ros import bags
-    from neuroloc_ros.export import METADATA_FILE, read_metadata
+    from neuroloc_ros.modelfile.contract import METADATA_FILE
+    from neuroloc_ros.modelfile.reader import read_metadata
 
     folder = tmp_path_factory.mktemp("bad_inputs")
     files: dict = {"tiny": tiny_model, **damaged_models, "folder": folder / "a_folder"}

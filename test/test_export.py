@@ -12,11 +12,12 @@ import torch
 from neuroloc_ros import __version__
 from neuroloc_ros.checkpoint import Checkpoint, PoseStats, default_normalization, save_checkpoint
 from neuroloc_ros.cli import main
-from neuroloc_ros.export import export_checkpoint, read_metadata
-from neuroloc_ros.inference import Localizer
 from neuroloc_ros.model import GridSpec, ModelConfig, build_model
 from neuroloc_ros.model.preprocess import preprocess
 from neuroloc_ros.model.rotation import rotation_to_quat
+from neuroloc_ros.modelfile.build import export_checkpoint
+from neuroloc_ros.modelfile.localizer import Localizer
+from neuroloc_ros.modelfile.reader import read_metadata
 
 NEUROLOC = str(Path(sys.executable).parent / "neuroloc")
 CFG = ModelConfig(variant="neuroloc", backbone="resnet18", feat_dim=32, input_size=64)

@@ -10,9 +10,11 @@ import torch
 from neuroloc_ros.checkpoint import Checkpoint, PoseStats
 from neuroloc_ros.cli import main
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.export import METADATA_FILE, ExportOptions, build_exported, export_checkpoint, read_metadata
-from neuroloc_ros.inference import Localizer
 from neuroloc_ros.model import GridSpec, ModelConfig, build_model
+from neuroloc_ros.modelfile.build import build_exported, export_checkpoint
+from neuroloc_ros.modelfile.contract import METADATA_FILE, ExportOptions
+from neuroloc_ros.modelfile.localizer import Localizer
+from neuroloc_ros.modelfile.reader import read_metadata
 from neuroloc_ros.node.params import NodeSettings, parameter_specs
 from neuroloc_ros.node.serving import load_model
 

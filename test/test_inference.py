@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.localizer import Localizer
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_weights_that_do_not_match_their_sha256_are_refused_in_one_line(damaged_
 
 def test_a_nan_pose_is_never_returned_and_eval_names_the_frame(damaged_models, tmp_path, synth_scene, capsys):
     from neuroloc_ros.cli import main
-    from neuroloc_ros.inference import NonFiniteOutputError
+    from neuroloc_ros.modelfile.localizer import NonFiniteOutputError
 
     nan_model = damaged_models["nan"]
     with pytest.raises(NonFiniteOutputError, match="non-finite pose for image 0") as caught:

@@ -27,9 +27,10 @@ from sensor_msgs.msg import CompressedImage, Image
 from visualization_msgs.msg import Marker
 
 from msg_adapters.image import ENCODINGS, compressed_to_rgb, image_to_rgb
-from neuroloc_ros.export import export_untrained
 from neuroloc_ros.gridspec import GridSpec
-from neuroloc_ros.inference import Localizer, file_sha256
+from neuroloc_ros.modelfile.build import export_untrained
+from neuroloc_ros.modelfile.contract import file_sha256
+from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.node.params import FALLBACK_COVARIANCE_DIAGONAL
 
 
@@ -343,8 +344,8 @@ def calibrated_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import torch
 
     from neuroloc_ros.checkpoint import Checkpoint, PoseStats
-    from neuroloc_ros.export import export_checkpoint, untrained_grid
     from neuroloc_ros.model import ModelConfig, build_model
+    from neuroloc_ros.modelfile.build import export_checkpoint, untrained_grid
 
     cfg = ModelConfig(variant="neuroloc", backbone="resnet18", feat_dim=64, input_size=64)
     torch.manual_seed(2)

@@ -20,7 +20,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_probe import Probe, image_msg, scene, serving, start_node, stop_node, wait_until
 from sensor_msgs.msg import CompressedImage, Image
 
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.localizer import Localizer
 
 # The node ends within 2 s of a signal on a quiet machine (python's own exit with torch loaded
 # included); the bound leaves room for a loaded CI machine.
@@ -347,7 +347,8 @@ def test_initial_pose_on_start_relocalizes_once_after_activation(ros_domain, tin
 
 
 def test_online_memory_on_a_frozen_file_is_refused_live_and_it_keeps_serving(node, tiny_model, tmp_path):
-    from neuroloc_ros.export import ExportOptions, export_untrained
+    from neuroloc_ros.modelfile.build import export_untrained
+    from neuroloc_ros.modelfile.contract import ExportOptions
 
     probe = node
     frozen = export_untrained(

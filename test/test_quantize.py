@@ -5,9 +5,9 @@ import onnx
 import pytest
 
 from neuroloc_ros.cli import main
-from neuroloc_ros.export import read_metadata
-from neuroloc_ros.inference import Localizer
-from neuroloc_ros.quantize import MIN_CALIBRATION_FRAMES
+from neuroloc_ros.modelfile.int8 import MIN_CALIBRATION_FRAMES
+from neuroloc_ros.modelfile.localizer import Localizer
+from neuroloc_ros.modelfile.reader import read_metadata
 
 COMMON = ["export", "--untrained", "--backbone", "resnet18", "--feat-dim", "64", "--input-size", "64"]
 

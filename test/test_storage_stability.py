@@ -12,7 +12,7 @@ import pytest
 
 from neuroloc_ros.data import open_dataset
 from neuroloc_ros.evaluation.stability import online_drift, spread, write_sensitivity
-from neuroloc_ros.export import read_metadata
+from neuroloc_ros.modelfile.reader import read_metadata
 from neuroloc_ros.resources import bundled
 
 pytestmark = pytest.mark.skipif(

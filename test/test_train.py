@@ -260,8 +260,9 @@ def test_a_number_without_a_dot_is_a_number_on_the_command_line():
 
 
 def test_calibrate_adds_an_uncertainty_calibration_that_the_export_serves(straight_run: Path, tmp_path: Path):
-    from neuroloc_ros.export import export_checkpoint, read_metadata
-    from neuroloc_ros.inference import Localizer
+    from neuroloc_ros.modelfile.build import export_checkpoint
+    from neuroloc_ros.modelfile.localizer import Localizer
+    from neuroloc_ros.modelfile.reader import read_metadata
 
     assert load_checkpoint(straight_run / "last.pt").uncertainty is None  # opt-in
     calibrated = tmp_path / "calibrated.pt"

@@ -48,7 +48,7 @@ def generated_bag(path: Path, frames: int) -> Path:
 
 def bare_seconds(model: Path, images: np.ndarray, batch_size: int) -> float:
     """Seconds for the bare model to predict every image in batches (after one warm-up pass)."""
-    from neuroloc_ros.inference import Localizer
+    from neuroloc_ros.modelfile.localizer import Localizer
 
     localizer = Localizer(model)
     localizer.set_online_memory(False)
@@ -104,7 +104,8 @@ def measure(bag: Path, model: Path, image_topic: str, batch_size: int, rounds: i
 
 def _cmd_bench_bag(args: argparse.Namespace) -> int:
     from neuroloc_ros.errors import NeuroLocError
-    from neuroloc_ros.export import ExportOptions, export_untrained
+    from neuroloc_ros.modelfile.build import export_untrained
+    from neuroloc_ros.modelfile.contract import ExportOptions
 
     if args.frames < 1 or args.rounds < 1 or args.batch_size < 1:
         raise NeuroLocError("bench bag: --frames, --rounds and --batch-size must be at least 1")

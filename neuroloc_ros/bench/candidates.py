@@ -25,8 +25,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from neuroloc_ros.export import ExportOptions, export_checkpoint, export_untrained
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained
+from neuroloc_ros.modelfile.contract import ExportOptions
+from neuroloc_ros.modelfile.localizer import Localizer
 
 __all__ = ["BACKBONE_OF", "Candidate", "backbones", "exported_models", "model_gflop"]
 
@@ -105,9 +106,9 @@ def backbones(
     import onnxruntime as ort
 
     from neuroloc_ros.model.resnet import ResNetEncoder
-    from neuroloc_ros.onnx_export import torch_to_onnx
-    from neuroloc_ros.onnx_runtime import session_options
-    from neuroloc_ros.quantize import encoder_nodes, quantize_static_onnx
+    from neuroloc_ros.modelfile.int8 import encoder_nodes, quantize_static_onnx
+    from neuroloc_ros.modelfile.onnx_file import torch_to_onnx
+    from neuroloc_ros.modelfile.onnx_runtime import session_options
 
     def encoder() -> ResNetEncoder:
         torch.manual_seed(0)

@@ -158,7 +158,7 @@ def _images(folder: Path, size: int) -> tuple[np.ndarray, str]:
 
 def _calibration(frames: np.ndarray) -> list[np.ndarray]:
     """The frames and their mirror images: at least MIN_CALIBRATION_FRAMES views for int8."""
-    from neuroloc_ros.quantize import MIN_CALIBRATION_FRAMES
+    from neuroloc_ros.modelfile.int8 import MIN_CALIBRATION_FRAMES
 
     views = list(frames) + [np.ascontiguousarray(f[:, ::-1]) for f in frames]
     while len(views) < MIN_CALIBRATION_FRAMES:
@@ -181,7 +181,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from tqdm import tqdm
 
     from neuroloc_ros.bench.candidates import BACKBONE_OF, Candidate, backbones, exported_models, model_gflop
-    from neuroloc_ros.quantize import network_inputs
+    from neuroloc_ros.modelfile.int8 import network_inputs
     from neuroloc_ros.training.precision import cpu_has_bf16
 
     torch.set_num_threads(args.threads)

@@ -77,7 +77,7 @@ class BareModel:
     """The exported model run directly in this process, warmed up, timed in several batches."""
 
     def __init__(self, model: Path, rgb: np.ndarray, threads: int) -> None:
-        from neuroloc_ros.inference import Localizer
+        from neuroloc_ros.modelfile.localizer import Localizer
 
         self.localizer, self.rgb, self.threads, self.times = Localizer(model), rgb, threads, []
         self._run(WARM_UP_RUNS, "bare model warm-up", keep=False)
@@ -240,7 +240,7 @@ def _cmd(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="neuroloc_bench_node_") as tmp:
         model = args.model
         if model is None:
-            from neuroloc_ros.export import export_untrained
+            from neuroloc_ros.modelfile.build import export_untrained
 
             print("exporting an untrained ResNet34 D=2048 input-256 model ...", file=sys.stderr)
             model = export_untrained(

@@ -22,7 +22,7 @@ from msg_adapters.pose import rotation_error_deg
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.evaluation.metrics import translation_errors
-from neuroloc_ros.inference import Localizer
+from neuroloc_ros.modelfile.localizer import Localizer
 
 
 class Change(NamedTuple):

@@ -1,4 +1,4 @@
-"""The deployable module: uint8 RGB in, metric pose out (scripted and saved by neuroloc_ros.export).
+"""The deployable module: uint8 RGB in, metric pose out (scripted and saved by neuroloc_ros.modelfile).
 
 Input uint8 RGB [H, W, 3] or [B, H, W, 3] of any size; preprocessing inside (short side resized to
 the input size, center crop, normalised with the stored image statistics). Output position

@@ -1,0 +1,40 @@
+"""The model file: what it is, how it is written, read and run. One concept per file, floors only down.
+
+- `contract.py` (floor 0): format names, the metadata file, precisions, ONNX inputs and outputs,
+  ExportOptions, the hashes (file, tensors, state dict, ONNX initializers) and atomic writes.
+- `torchscript.py`, `int8.py`, `onnx_runtime.py`, `reader.py` (floor 1): the TorchScript file
+  (written unfrozen or frozen, loaded and checked); int8 quantization of the ONNX network; the
+  ONNX Runtime session; reading a file's metadata without its model (`ModelFile`, `read_metadata`).
+- `onnx_file.py`, `localizer.py` (floor 2): the ONNX writer (preprocessing nodes, named outputs,
+  metadata_props); `Localizer`, which runs either file on RGB arrays (`Prediction`).
+- `build.py` (floor 3): from a network or a training checkpoint to a file (`export_checkpoint`,
+  `export_untrained`).
+
+The commands over it are `neuroloc export` / `neuroloc info` (neuroloc_ros.export). The wing
+imports nothing from the node, the bag tools, training, evaluation or the dataset formats.
+The names below are resolved on first use (PEP 562), so importing `contract` imports no torch.
+"""
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained
+    from neuroloc_ros.modelfile.localizer import Localizer, Prediction
+    from neuroloc_ros.modelfile.reader import ModelFile, read_metadata
+
+_WHERE = {
+    "Localizer": "localizer",
+    "ModelFile": "reader",
+    "Prediction": "localizer",
+    "export_checkpoint": "build",
+    "export_untrained": "build",
+    "read_metadata": "reader",
+}
+__all__ = ["Localizer", "ModelFile", "Prediction", "export_checkpoint", "export_untrained", "read_metadata"]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
