@@ -8,12 +8,14 @@ This process plays one 640 x 480 rgb8 image into the node's `image` topic and mo
 - then a flood (2.5x the model's rate, 10..100 Hz): poses per second after its first second
   (sustained_hz); rate_ratio = sustained_hz x model_ms / 1000 (1.0: the node adds nothing);
 - convert_ms: Image message fields -> torch tensor, median.
+With `--map SITE.map` the node's phases run twice, NeuroLoc alone (map_path none) and refined
+against the map, on the first image of `--bag` (default: the bundled demo bag, 640 x 480), and
+both are printed ("refined" in the JSON).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -28,7 +30,9 @@ from tqdm import tqdm
 
 from neuroloc_ros import bags
 from neuroloc_ros.argtypes import ros_domain_id
+from neuroloc_ros.bench.machine import bench_json
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.resources import bundled
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 
 LATENCY_HZ = 5.0
@@ -174,13 +178,22 @@ def _warm_up(monitor: PoseMonitor, proc: NodeProcess) -> None:
 
 
 def node_timings(
-    model: Path, rgb: np.ndarray, domain: int, *, threads: int, frames: int, flood_hz: float, flood_s: float
+    model: Path,
+    rgb: np.ndarray,
+    domain: int,
+    *,
+    threads: int,
+    frames: int,
+    flood_hz: float,
+    flood_s: float,
+    site_map: Path | None = None,
 ) -> tuple[dict[str, float], np.ndarray]:
     """Latency summary and every latency (ms) at 5 Hz, and the sustained rate under a flood."""
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    proc = NodeProcess(
-        node_command({"model_path": model, "num_threads": threads}), isolated_environment(domain)
-    )
+    params = {"model_path": model, "num_threads": threads, "map_path": site_map or "none"}
+    # The bench measures latency: the gate (which holds back unverified poses) is off.
+    params |= {"min_confidence": 0.0, "max_jump_m": 0.0, "max_jump_deg": 0.0}
+    proc = NodeProcess(node_command(params), isolated_environment(domain))
     monitor = PoseMonitor(domain)
     try:
         monitor.set_image(rgb)
@@ -235,7 +248,7 @@ def plot(path: Path, latencies: np.ndarray, result: dict[str, Any]) -> None:
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    rgb = bench_image()
+    rgb = bench_image() if args.map is None else first_bag_image(args.bag or bundled("bags/demo"))
     domain = args.domain_id if args.domain_id is not None else 150 + os.getpid() % 80
     with tempfile.TemporaryDirectory(prefix="neuroloc_bench_node_") as tmp:
         model = args.model
@@ -261,16 +274,30 @@ def _cmd(args: argparse.Namespace) -> int:
             flood_hz=flood_hz,
             flood_s=args.flood_s,
         )
+        refined = None
+        if args.map is not None:
+            refined, _ = node_timings(
+                Path(model),
+                rgb,
+                domain,
+                threads=args.threads,
+                frames=args.frames,
+                flood_hz=flood_hz,
+                flood_s=args.flood_s,
+                site_map=Path(args.map),
+            )
         bare.sample(args.rounds - args.rounds // 2)
     model_ms = bare.median_ms
-    result = {**node, "model_ms": model_ms, "convert_ms": convert_ms(rgb)}
+    result: dict[str, Any] = {**node, "model_ms": model_ms, "convert_ms": convert_ms(rgb)}
     result["rate_ratio"] = node["sustained_hz"] * model_ms / 1000.0
+    if refined is not None:
+        result["refined"] = {**refined, "site_map": str(args.map)}
     result["model"] = str(args.model) if args.model else "untrained resnet34 D=2048 input 256"
     if args.plot:
         plot(args.plot, latencies, result)
         print(f"wrote {args.plot}", file=sys.stderr)
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(bench_json(result, indent=2))
     else:
         print(_table(result))
     return 0
@@ -287,8 +314,27 @@ def _table(r: dict[str, Any]) -> str:
             f"p50 - model_ms = {r['latency_ms_p50'] - r['model_ms']:.1f} ms, goal <= 10)",
             f"sustained under flood   {r['sustained_hz']:8.2f} Hz (input {r['flood_hz']:.0f} Hz)",
             f"rate_ratio              {r['rate_ratio']:8.3f} (sustained_hz x model_ms / 1000; goal >= 0.9)",
+            *_refined_lines(r.get("refined")),
         ]
     )
+
+
+def _refined_lines(refined: dict[str, Any] | None) -> list[str]:
+    if refined is None:
+        return []
+    return [
+        f"refined ({refined['site_map']}):",
+        f"  latency at 5 Hz       p50 {refined['latency_ms_p50']:.1f}  p90 {refined['latency_ms_p90']:.1f}  "
+        f"max {refined['latency_ms_max']:.1f} ms (p90 goal <= 60)",
+        f"  sustained under flood {refined['sustained_hz']:8.2f} Hz",
+    ]
+
+
+def first_bag_image(bag: Path) -> np.ndarray:
+    """The first image of a bag's default image topic, as RGB."""
+    for _, msg in bags.iter_messages(Path(bag), bags.IMAGE_TOPIC):
+        return bags.rgb_of(msg)
+    raise NeuroLocError(f"{bag}: no image on {bags.IMAGE_TOPIC}")
 
 
 def register(benches: argparse._SubParsersAction) -> None:
@@ -301,6 +347,8 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument("--rounds", type=int, default=20, help="timed bare-model runs (default 20)")
     p.add_argument("--threads", type=int, default=1, help="torch threads, node and bare model (default 1)")
     p.add_argument("--plot", type=Path, help="also write a latency histogram PNG here")
+    p.add_argument("--map", type=Path, help="also time the node refining against this site map")
+    p.add_argument("--bag", type=Path, help="with --map: the bag whose first image is played (demo bag)")
     p.add_argument(
         "--domain-id", type=ros_domain_id, help="ROS_DOMAIN_ID for the run (default 150 + pid %% 80)"
     )
