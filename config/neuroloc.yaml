@@ -11,7 +11,9 @@ neuroloc:
     # (none there: NeuroLoc alone, said once), '' = refinement off, else a path.
     map_path: auto
     device: cpu                 # cpu | cuda | auto
-    num_threads: 0              # CPU inference threads, 0 = torch default
+    num_threads: 0              # CPU inference threads, 0 = the fastest count, timed at load
+    # auto: a bf16 file runs in fp32 on a CPU without native bf16 (cast at load) | fp32 | bf16 | as-stored
+    precision: auto
     global_frame_id: map        # frame_id of every output
     base_frame_id: base_link    # the frame whose pose ~/pose reports
     # Pose of base_frame_id in the camera frame: x y z qx qy qz qw (identity: report the camera pose).

@@ -167,6 +167,7 @@ def bag_eval(
     site_map: str | Path = "none",
     progress: bool = True,
     print_table: bool = True,
+    precision: str = "auto",
 ) -> BagEvalResult:
     """Stream the bag through the model; write the report and the prediction bag into `out`.
 
@@ -185,7 +186,7 @@ def bag_eval(
     image_type = bags.topic_type(bag, image_topic, bags.IMAGE_TYPES)
     gt, skip_reason = resolve_ground_truth(bag, gt_topic)
     gate = gate or GateSettings()
-    localizer = Localizer(model, device=device)
+    localizer = Localizer(model, device=device, precision=precision)
     localizer.set_online_memory(False)
     grid = localizer.grid
     total = bags.message_counts(bag).get(image_topic) or None
@@ -303,6 +304,7 @@ def _cmd_bag_eval(args: argparse.Namespace) -> int:
         gate=gate_settings(args),
         site_map=args.map,
         progress=not args.quiet,
+        precision=args.precision,
     )
     rate = result.frames / result.seconds if result.seconds > 0 else float("nan")
     print(f"{result.frames} images in {result.seconds:.1f} s ({rate:.1f} img/s); outputs in {args.out}")

@@ -278,9 +278,12 @@ def bag_camera(bag: Path, image_topic: str, training: PinholeCamera | None) -> B
 
 
 def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
-    """BAG, --model, --image-topic, --gt-topic, --max-gap-ms and --out (shared with replay)."""
+    """BAG, --model, --precision, --image-topic, --gt-topic, --max-gap-ms, --map, gate (also replay's)."""
+    from neuroloc_ros.modelfile.precision import add_precision_argument
+
     parser.add_argument("bag", type=Path, metavar="BAG", help="ROS 2 bag (mcap or sqlite3) folder")
     parser.add_argument("--model", type=Path, required=True, metavar="M", help="exported model (.pt)")
+    add_precision_argument(parser)
     parser.add_argument(
         "--image-topic", default=bags.IMAGE_TOPIC, help="Image or CompressedImage topic (%(default)s)"
     )

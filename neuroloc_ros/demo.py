@@ -12,6 +12,7 @@ from pathlib import Path
 
 from neuroloc_ros import bags
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.modelfile.precision import add_precision_argument
 from neuroloc_ros.resources import bundled
 
 DEMO_BAG = Path("bags") / "demo"
@@ -37,6 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--lossless", action="store_true", help="wait for each pose before the next image")
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N images (a short run)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_precision_argument(parser)
     parser.set_defaults(func=_cmd_demo)
 
 
@@ -67,6 +69,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         max_gap_ms=50.0,
         quiet=args.quiet,
         map=MAP_BESIDE_MODEL,  # models/demo.map, the node's default
+        precision=args.precision,
         **GateSettings()._asdict(),  # the node's default gate
     )
     run_replay(replay_args)

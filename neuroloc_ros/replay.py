@@ -93,12 +93,14 @@ def replay_node_command(
     *,
     name: str,
     site_map: Path | None = None,
+    precision: str = "auto",
 ) -> list[str]:
-    """neuroloc_node's command line: name, model and map, transport and QoS, frozen memory, gate."""
+    """neuroloc_node's command line: name, model, precision, map, transport and QoS, frozen memory, gate."""
     input_name = "image/compressed" if compressed else "image"
     params: dict[str, object] = {
         "model_path": Path(model).resolve(),
         "map_path": Path(site_map).resolve() if site_map is not None else "none",
+        "precision": precision,
         "input_transport": "compressed" if compressed else "raw",
         "image_qos": "reliable" if lossless else "sensor_data",
         "online_memory": False,
@@ -356,6 +358,7 @@ def replay(
     gate: GateSettings | None = None,
     site_map: str | Path = "none",
     progress: bool = True,
+    precision: str = "auto",
 ) -> ReplayResult:
     """Replay the bag's images through the node; write the report, live.json and node.log.
 
@@ -381,7 +384,7 @@ def replay(
         raise NeuroLocError(f"{bag}: the image topic {image_topic} has no messages")
     map_path = resolve_map_path(site_map, Path(model))
     if start_node:  # the model the node is to load, checked here first: one line, not the node's log
-        checker = Localizer(model)
+        checker = Localizer(model, probe=False, precision=precision)
         metadata, grid = checker.metadata, checker.grid
         if map_path is not None:
             check_site_map(read_site_map(map_path), map_path, checker)
@@ -403,7 +406,14 @@ def replay(
     try:
         if start_node:
             command = replay_node_command(
-                model, image_topic, compressed, lossless, gate, name=node_name, site_map=map_path
+                model,
+                image_topic,
+                compressed,
+                lossless,
+                gate,
+                name=node_name,
+                site_map=map_path,
+                precision=precision,
             )
             node = NodeProcess(command, env, out / "node.log")
         info = bags.first_camera_info(bag, image_topic)
@@ -526,6 +536,7 @@ def run_replay(args: argparse.Namespace) -> ReplayResult:
         gate=gate_settings(args),
         site_map=args.map,
         progress=not args.quiet,
+        precision=args.precision,
     )
     print(format_live(result.live))
     print(f"outputs in {args.out}")

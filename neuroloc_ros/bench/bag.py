@@ -15,7 +15,6 @@ smaller the model's input.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from neuroloc_ros import bags
+from neuroloc_ros.bench.machine import bench_json
 
 GOAL_RATIO = 0.9
 
@@ -122,7 +122,7 @@ def _cmd_bench_bag(args: argparse.Namespace) -> int:
     result["bag"] = str(args.bag) if args.bag else f"generated ({args.frames} JPEG 640x480)"
     result["model"] = str(args.model) if args.model else "untrained resnet18, D 512, 256 px, frozen"
     if args.json:
-        print(json.dumps(result))
+        print(bench_json(result))
         return 0
     print(f"bag: {result['bag']}; model: {result['model']}; batch {args.batch_size}")
     print(f"bare model (decoded images, batched): {result['bare_model_fps']:.1f} frames/s")

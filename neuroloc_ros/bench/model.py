@@ -6,7 +6,9 @@ frozen and not, bf16, ONNX Runtime fp32, int8), each in ms per image at batch 1 
 the bare backbone in its own precision, and for fp32 the share of the sgemm peak its FLOPs reach.
 Latencies are medians (and minima) of interleaved runs (`--threads`), so that the machine's load
 hits all alike; the share of the peak compares the medians (and the minima) of the same rounds.
-The outputs of bf16, ONNX Runtime and int8 are compared with fp32's on real frames. The Hebbian
+The outputs of bf16, ONNX Runtime and int8 are compared with fp32's on real frames. The shipped
+model (models/demo.pt) and every `--model FILE` are timed through Localizer in each precision it
+runs in (`shipped`: auto, fp32, bf16, as-stored; a frozen or ONNX file only in its own). The Hebbian
 storage's efficient training step is compared with the reference: each case (one training step:
 forward with write + backward) runs in its own subprocess; its peak memory is the rise of the
 kernel's resident-set high-water mark (VmHWM, reset through /proc/self/clear_refs after set-up)
@@ -28,7 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from neuroloc_ros.bench.machine import bench_json
 from neuroloc_ros.model.config import BACKBONES
+from neuroloc_ros.resources import bundled
 
 HEBBIAN_DIM = 2048
 HEBBIAN_BATCHES = (1, 32, 128)
@@ -214,6 +218,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         stages.update()
         predictions = {name: model.predict(frames) for name, model in models.items()}
         stages.update()
+    shipped = shipped_models(args.model, args.threads, args.rounds)
     hebbian = bench_hebbian(args.threads) if args.hebbian else None
     if args.hebbian:
         stages.update()
@@ -268,7 +273,39 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "bf16_ms": ms["median"].get("bf16"),
         "bf16_speedup": ms["median"]["fp32_frozen"] / ms["median"]["bf16"] if bf16 else None,
         "hebbian": hebbian,
+        "shipped": shipped,
     }
+
+
+def shipped_models(files: list[Path], threads: int, rounds: int) -> dict[str, Any]:
+    """Each file through Localizer in each precision it runs in: what runs, median / min ms per frame.
+
+    `as_stored_vs_auto` is how much slower the file as written is than precision auto's choice.
+    """
+    from neuroloc_ros.errors import NeuroLocError
+    from neuroloc_ros.modelfile.localizer import Localizer
+    from neuroloc_ros.modelfile.precision import AS_STORED, AUTO, PRECISION_CHOICES
+
+    result = {}
+    for path in files:
+        loaded = {}
+        for precision in PRECISION_CHOICES:
+            try:
+                loaded[precision] = Localizer(path, num_threads=threads, precision=precision)
+            except NeuroLocError:  # a frozen or ONNX file runs only in its own precision
+                continue
+        size = loaded[AS_STORED].input_size
+        image = np.random.default_rng(1).integers(0, 256, (1, size, size, 3), dtype=np.uint8)
+        ms = _latency({p: lambda loc=loc, rgb=image: loc.predict(rgb) for p, loc in loaded.items()}, rounds)
+        result[str(path)] = {
+            "stored": loaded[AS_STORED].stored_precision,
+            "input_size": size,
+            "runs_in": {p: loc.precision for p, loc in loaded.items()},
+            "median_ms": ms["median"],
+            "min_ms": ms["min"],
+            "as_stored_vs_auto": ms["median"][AS_STORED] / ms["median"][AUTO],
+        }
+    return result
 
 
 def _table(result: dict[str, Any]) -> str:
@@ -300,6 +337,12 @@ def _table(result: dict[str, Any]) -> str:
             f"{name} vs fp32 on {result['output_gap_images']}: max |dt| {gap['max_dt_m']:.4f} m, "
             f"max dq {gap['max_dq_deg']:.3f} deg"
         )
+    for path, shipped in result["shipped"].items():
+        times = ", ".join(f"{p} ({shipped['runs_in'][p]}) {ms:.1f}" for p, ms in shipped["median_ms"].items())
+        lines.append(
+            f"{path} (stored {shipped['stored']}, {shipped['input_size']} px) through Localizer, median ms: "
+            f"{times}; as stored {shipped['as_stored_vs_auto']:.2f}x auto"
+        )
     if result["hebbian"] is None:
         return "\n".join(lines)
     lines += [
@@ -322,8 +365,12 @@ def _cmd(args: argparse.Namespace) -> int:
 
     if args.checkpoint and not args.checkpoint.is_file():
         raise NeuroLocError(f"{args.checkpoint}: no such checkpoint file")
+    args.model = [bundled("models/demo.pt"), *(args.model or [])]
+    for path in args.model:
+        if not path.is_file():
+            raise NeuroLocError(f"{path}: no such model file")
     result = run(args)
-    print(json.dumps(result, indent=2) if args.json else _table(result))
+    print(bench_json(result, indent=2) if args.json else _table(result))
     return 0
 
 
@@ -341,6 +388,15 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument("--feat-dim", type=int, default=2048, help="D of the untrained model (%(default)s)")
     p.add_argument("--rounds", type=int, default=30, help="timed runs per model (default 30)")
     p.add_argument("--checkpoint", type=Path, help="trained checkpoint to use instead of random weights")
+    p.add_argument(
+        "--model",
+        type=Path,
+        action="append",
+        default=None,
+        metavar="FILE",
+        help="also time this exported file through Localizer in each precision (repeatable; the shipped "
+        "models/demo.pt always)",
+    )
     p.add_argument("--images", type=Path, default=DEFAULT_IMAGES, help="folder with *.color.* frames")
     p.add_argument(
         "--no-hebbian", dest="hebbian", action="store_false", help="skip the Hebbian storage cases (shorter)"

@@ -14,7 +14,6 @@ the median round reported:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -26,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from neuroloc_ros import bags
+from neuroloc_ros.bench.machine import bench_json
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.resources import bundled
 
@@ -158,7 +158,7 @@ def _cmd(args: argparse.Namespace) -> int:
     images = bag_images(Path(bag), args.image_topic, args.images)
     result = refine_timings(Path(model), Path(site_map), images, args.threads)
     result["cpu_count"] = os.cpu_count()
-    print(json.dumps(result, indent=2) if args.json else _table(result))
+    print(bench_json(result, indent=2) if args.json else _table(result))
     return 0
 
 

@@ -26,7 +26,6 @@ of 433 KB or less), so the node would see only part of the rate the soak plays.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import statistics
@@ -40,6 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 from neuroloc_ros.argtypes import positive_float, ros_domain_id
+from neuroloc_ros.bench.machine import bench_json
 from neuroloc_ros.bench.node import START_TIMEOUT_S, PoseMonitor, _warm_up, bench_image
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.ros_client import NodeProcess, isolated_environment, node_command
@@ -430,7 +430,7 @@ def _cmd(args: argparse.Namespace) -> int:
         param_every=args.param_every,
         size=size,
     )
-    print(json.dumps(result, indent=2) if args.json else _table(result))
+    print(bench_json(result, indent=2) if args.json else _table(result))
     return 1 if result["crashes"] else 0
 
 

@@ -1,10 +1,11 @@
 """`neuroloc bench synth`: render speed at 320 x 240, and the full synth (PNG, pose files) against it."""
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
+
+from neuroloc_ros.bench.machine import bench_json
 
 
 def register(benches: argparse._SubParsersAction) -> None:
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         "synth_vs_render": round(synth_fps / render_fps, 3),
     }
     if args.json:
-        print(json.dumps(result))
+        print(bench_json(result))
     else:
         print(
             f"synth bench at {result['size']}, {result['frames']} frames: render {render_fps:.1f} frames/s, "

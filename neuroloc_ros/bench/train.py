@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import tempfile
 import time
 from pathlib import Path
+
+from neuroloc_ros.bench.machine import bench_json
 
 
 def register(benches: argparse._SubParsersAction) -> None:
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         **precision,
     }
     if args.json:
-        print(json.dumps(result))
+        print(bench_json(result))
     else:
         print(
             f"train bench at {args.input_size}x{args.input_size}, batch {args.batch_size}, "

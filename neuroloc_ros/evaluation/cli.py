@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from neuroloc_ros.data import add_dataset_arguments
+from neuroloc_ros.modelfile.precision import add_precision_argument
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -18,6 +19,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "errors, the paper's metrics and table, report.json, per_frame.csv, pred.tum/gt.tum, report.png.",
     )
     parser.add_argument("model", type=Path, metavar="MODEL", help="exported TorchScript file")
+    add_precision_argument(parser)
     add_dataset_arguments(parser)
     parser.add_argument("--split", choices=("train", "test"), default="test", help="%(default)s")
     parser.add_argument("--out", type=Path, default=Path("out/eval"), help="report directory (%(default)s)")
@@ -69,6 +71,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         device=args.device,
         progress=not args.quiet,
         site_map=args.map,
+        precision=args.precision,
     )
     method = f"NeuroLoc ({result.meta['variant']})" + (" + site map" if args.map else "")
     write_report(

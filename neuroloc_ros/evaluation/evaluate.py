@@ -72,6 +72,7 @@ def evaluate(
     progress: bool = True,
     site_map: Path | None = None,
     refine_options: RefineOptions | None = None,
+    precision: str = "auto",
 ) -> Evaluation:
     """Predict every frame of `test_set`; with `train_set`, also run both baselines.
 
@@ -79,7 +80,7 @@ def evaluate(
     model's frames are then the published ones (refined, or NeuroLoc's where refinement fell back),
     and NeuroLoc's own poses are the baseline NEUROLOC_ALONE.
     """
-    localizer = Localizer(model, device=device)
+    localizer = Localizer(model, device=device, precision=precision)
     if site_map is not None:
         refined = RefinedLocalizer(localizer, site_map, refine_options)
         try:

@@ -7,6 +7,9 @@ chooses: TorchScript (neuroloc_ros.modelfile.torchscript) or ONNX Runtime
 
 from __future__ import annotations
 
+import logging
+import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,11 +18,33 @@ import numpy as np
 import torch
 
 from neuroloc_ros.errors import NeuroLocError, first_line
-from neuroloc_ros.modelfile.contract import file_sha256, is_onnx_path
+from neuroloc_ros.modelfile.contract import ONLINE_MEMORY_METHOD, file_sha256, is_onnx_path
+from neuroloc_ros.modelfile.cpu import cpu_info
+from neuroloc_ros.modelfile.precision import (
+    AS_STORED,
+    AUTO,
+    cast_torchscript,
+    check_precision,
+    median_ms,
+    probe_threads,
+    run_precision,
+    stored_precision,
+)
 from neuroloc_ros.modelfile.reader import ModelFile, model_meta
 from neuroloc_ros.modelfile.torchscript import load_torchscript
 
-__all__ = ["Localizer", "NonFiniteOutputError", "Prediction", "non_finite_frames", "uncertainty_columns"]
+LOG = logging.getLogger(__name__)
+LoadLog = Callable[[int, str], None]
+"""Where Localizer says what it chose at load: (logging level, one line)."""
+
+__all__ = [
+    "LoadLog",
+    "Localizer",
+    "NonFiniteOutputError",
+    "Prediction",
+    "non_finite_frames",
+    "uncertainty_columns",
+]
 
 
 class NonFiniteOutputError(NeuroLocError):
@@ -52,14 +77,39 @@ class Localizer:
     The file's suffix chooses the runtime: `.onnx` runs in ONNX Runtime (neuroloc_ros.modelfile.onnx_runtime).
     """
 
-    def __init__(self, path: Path, device: str = "cpu", num_threads: int | None = None) -> None:
+    def __init__(
+        self,
+        path: Path,
+        device: str = "cpu",
+        num_threads: int | None = None,
+        *,
+        precision: str = AUTO,
+        probe: bool = True,
+        log: LoadLog | None = None,
+    ) -> None:
+        """Load `path`; `precision` and `num_threads` (None: probed) as in neuroloc_ros.modelfile.precision.
+
+        `probe=False` skips the thread probe (a file only checked, never served); `log` receives the
+        INFO / WARN lines of what was chosen at load (default: this module's logger).
+        """
         self.path = Path(path)
+        check_precision(precision)
+        self._log = log or LOG.log
         self.file = ModelFile.read(self.path)
         self.metadata, self.input_size, self.grid = self.file.metadata, self.file.input_size, self.file.grid
         self.camera = self.file.camera
         self.sha256 = file_sha256(self.path)
+        self.cpu = cpu_info()
+        self.stored_precision = stored_precision(self.path, self.metadata)
+        on_cpu = str(device).startswith("cpu")
+        castable = not is_onnx_path(self.path) and not self.metadata.get("frozen")
+        requested = AS_STORED if precision == AUTO and not on_cpu else precision  # auto is the CPU's choice
+        self.precision, problem = run_precision(
+            self.path, requested, self.stored_precision, castable=castable, cpu=self.cpu
+        )
+        self.num_threads: int | None = None
         if num_threads is not None:
-            torch.set_num_threads(num_threads)
+            self.set_threads(num_threads)
         self.module: torch.jit.ScriptModule | None = None
         if is_onnx_path(self.path):
             from neuroloc_ros.modelfile.onnx_runtime import OnnxModel
@@ -76,12 +126,79 @@ class Localizer:
                     f"{self.path}: cannot load the model on {device} ({first_line(exc)})"
                 ) from None
             self.module = load_torchscript(self.path, self.metadata, self.device)
+            if self.precision != self.stored_precision:
+                self.module = cast_torchscript(self.module, self.precision)
+                why = "as asked" if precision != AUTO else f"no native bf16 on {self.cpu.describe()}"
+                self._log(
+                    logging.INFO,
+                    f"{self.path.name}: stored in {self.stored_precision}, runs in {self.precision} ({why}): "
+                    "weights cast at load, module frozen",
+                )
             self._run = self._run_torchscript
+        if problem:
+            self._log(logging.WARNING, problem)
+        elif on_cpu and self.precision == "bf16" and not self.cpu.native_bf16:
+            self._log(logging.WARNING, self._bf16_cost(castable))
+        if num_threads is None:
+            self._choose_threads(probe and on_cpu)
+
+    def _sample(self) -> np.ndarray:
+        """A black frame of the model's input size, for the load-time probes."""
+        return np.zeros((1, self.input_size, self.input_size, 3), np.uint8)
+
+    def _bf16_cost(self, castable: bool) -> str:
+        """The WARN line of a bf16 model on a CPU without native bf16, with its cost measured here."""
+        sample, size = self._sample(), self.input_size
+        slow = median_ms(lambda: self._run(sample))
+        line = f"{self.path.name}: runs in bf16 on a CPU without native bf16 ({self.cpu.describe()}): "
+        if not castable:
+            return line + f"{slow:.1f} ms per {size}x{size} frame measured at load"
+        fp32 = cast_torchscript(load_torchscript(self.path, self.metadata, self.device), "fp32")
+        fast = median_ms(lambda: self._forward(fp32, sample))
+        return line + (
+            f"{slow:.1f} ms per {size}x{size} frame measured at load, {fast:.1f} ms in fp32 "
+            f"({slow / fast:.1f}x slower; precision auto runs it in fp32)"
+        )
+
+    def set_threads(self, threads: int) -> None:
+        """Run inference on `threads` CPU threads (above the core count: accepted, with a WARN)."""
+        if threads < 1:
+            raise NeuroLocError(f"num_threads {threads} must be at least 1")
+        if threads > self.cpu.cores:
+            self._log(
+                logging.WARNING,
+                f"num_threads {threads} is above the {self.cpu.cores} cores of this CPU: accepted, but "
+                f"the threads compete for the cores (usually slower than {self.cpu.cores})",
+            )
+        self.num_threads = threads
+        torch.set_num_threads(threads)
+
+    def _choose_threads(self, probe: bool) -> None:
+        """The thread count when none is given: probed (neuroloc_ros.modelfile.precision.probe_threads).
+
+        No probe for ONNX files, one core, OMP_NUM_THREADS set in the environment, or `probe` False:
+        torch's count then.
+        """
+        pinned = "OMP_NUM_THREADS" in os.environ
+        if not probe or self.runtime != "torchscript" or self.cpu.cores < 2 or pinned:
+            self.num_threads = torch.get_num_threads()
+            return
+        sample = self._sample()
+        self.num_threads, timings = probe_threads(lambda: self._run(sample), self.cpu.cores)
+        measured = ", ".join(f"{n}: {ms:.1f} ms" for n, ms in timings.items())
+        self._log(
+            logging.INFO,
+            f"{self.path.name}: {self.num_threads} inference threads, the fewest within 10 % of the "
+            f"fastest at load ({measured} per {self.input_size}x{self.input_size} frame)",
+        )
 
     @property
     def writable_storage(self) -> bool:
-        """Whether `set_online_memory(True)` can work: unfrozen files and `--online-memory` exports."""
-        return self.runtime == "torchscript" and bool(self.metadata.get("online_memory", True))
+        """Whether `set_online_memory(True)` can work: unfrozen files and `--online-memory` exports.
+
+        Asked of the loaded module (does it have the method?), never of the metadata's flags.
+        """
+        return self.module is not None and hasattr(self.module, ONLINE_MEMORY_METHOD)
 
     def report_meta(self) -> dict[str, Any]:
         """`model_meta` of this model."""
@@ -95,14 +212,23 @@ class Localizer:
         """
         if not self.writable_storage:
             if enabled:
+                advice = (
+                    "ONNX files have none; serve a TorchScript file exported with "
+                    "`neuroloc export --online-memory`"
+                    if self.runtime == "onnxruntime"
+                    else "export the model with `neuroloc export --online-memory`"
+                )
                 kind = "an ONNX file" if self.runtime == "onnxruntime" else "a frozen file"
                 raise NeuroLocError(
                     f"{self.path}: online_memory needs a writable Hebbian storage, and this is {kind} "
-                    "whose storage is fixed (export the model with `neuroloc export --online-memory`)"
+                    f"whose storage is fixed ({advice})"
                 )
             return
         assert self.module is not None
-        self.module.set_online_memory(enabled)
+        try:
+            getattr(self.module, ONLINE_MEMORY_METHOD)(enabled)
+        except Exception as exc:  # a module of another maker: its method may fail in any way
+            raise NeuroLocError(f"{self.path}: set_online_memory failed ({first_line(exc)})") from None
 
     def _run_torchscript(self, batch: np.ndarray) -> dict[str, np.ndarray]:
         """Run the module; on the CPU without TorchScript's profiling executor.
@@ -112,9 +238,15 @@ class Localizer:
         is the same (measured in README "Measured numbers").
         """
         assert self.module is not None
+        return self._forward(self.module, batch)
+
+    def _forward(self, module: torch.jit.ScriptModule, batch: np.ndarray) -> dict[str, np.ndarray]:
+        """`module` on `batch` on this Localizer's device and thread count."""
+        if self.num_threads is not None and torch.get_num_threads() != self.num_threads:
+            torch.set_num_threads(self.num_threads)  # another Localizer (or thread) may have changed it
         optimize = self.device.type != "cpu"
         with torch.inference_mode(), torch.jit.optimized_execution(optimize):
-            out = self.module(torch.from_numpy(np.ascontiguousarray(batch)).to(self.device))
+            out = module(torch.from_numpy(np.ascontiguousarray(batch)).to(self.device))
         return {name: value.cpu().numpy() for name, value in out.items()}
 
     def predict(self, rgb: np.ndarray) -> Prediction:
@@ -146,9 +278,9 @@ class Localizer:
         )
         bad = non_finite_frames(prediction)
         if bad:
-            raise NonFiniteOutputError(
-                f"{self.path.name}: non-finite pose for image {bad[0]} of the batch", bad
-            )
+            finite = bool(np.isfinite(prediction.orientation_wxyz[bad[0]]).all())
+            what = "zero-norm quaternion" if finite and _zero_norm(prediction)[bad[0]] else "non-finite pose"
+            raise NonFiniteOutputError(f"{self.path.name}: {what} for image {bad[0]} of the batch", bad)
         return prediction
 
 
@@ -164,9 +296,16 @@ def uncertainty_columns(pred: Prediction) -> dict[str, np.ndarray]:
     }
 
 
+def _zero_norm(pred: Prediction) -> np.ndarray:
+    """Per frame: whether the quaternion is too short to normalise (a model's broken output)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.asarray(np.linalg.norm(pred.orientation_wxyz, axis=1) < 1e-6)
+
+
 def non_finite_frames(pred: Prediction) -> list[int]:
-    """Batch indices whose pose (or covariance, confidence) is not finite."""
+    """Batch indices whose pose (or covariance, confidence) is not finite, or whose quaternion is zero."""
     ok = np.isfinite(pred.position).all(axis=1) & np.isfinite(pred.orientation_wxyz).all(axis=1)
+    ok &= ~_zero_norm(pred)
     if pred.covariance is not None:
         ok &= np.isfinite(pred.covariance).all(axis=(1, 2))
     if pred.confidence is not None:

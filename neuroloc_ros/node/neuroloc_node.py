@@ -9,6 +9,7 @@ relocalization (`relocalize`), counters (`stats`) and the frame hand-over (`slot
 
 from __future__ import annotations
 
+import logging
 import sys
 import threading
 import time
@@ -151,7 +152,7 @@ class NeuroLocNode(LifecycleNode):
         changed = {name for name in values if getattr(new, name) != getattr(self.settings, name)}
         if self._model is not None and changed & MODEL_PARAMETERS:
             try:
-                model = load_model(new)
+                model = load_model(new, self._load_log)
             except NeuroLocError as exc:
                 self.get_logger().error(f"model not swapped, the old one keeps serving: {exc}")
                 return SetParametersResult(successful=False, reason=f"model not swapped: {exc}")
@@ -200,7 +201,7 @@ class NeuroLocNode(LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Load and test-run the model, create the output publishers."""
         try:
-            self._model = load_model(self.settings)
+            self._model = load_model(self.settings, self._load_log)
         except NeuroLocError as exc:
             self.get_logger().error(f"cannot load model: {exc}")
             self.stats.last_error = str(exc)
@@ -277,6 +278,13 @@ class NeuroLocNode(LifecycleNode):
             self.stats.worker_restarted("its thread ended")
             self.get_logger().error("the inference worker thread ended; restarting it")
             self._start_worker()
+
+    def _load_log(self, level: int, line: str) -> None:
+        """What the Localizer chose at load (precision, threads), in the node's log."""
+        if level >= logging.WARNING:
+            self.get_logger().warning(line)
+        else:
+            self.get_logger().info(line)
 
     def _announce(self, model: ServingModel, what: str) -> None:
         self.get_logger().info(f"{what}: {model.path} (sha256 {model.localizer.sha256[:12]})")

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from msg_adapters.image import ImageLimits
+from neuroloc_ros.modelfile.precision import AUTO, PRECISION_CHOICES
 from neuroloc_ros.modelfile.reader import FALLBACK_COVARIANCE_DIAGONAL, validation_variances
 from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.resources import bundled
@@ -50,7 +51,7 @@ MIN_RATE_HZ = 1e-3
 MAX_PATH_CHARS = 4096
 
 # Parameters whose change means loading (and test-running) a model before it is swapped in.
-MODEL_PARAMETERS = frozenset({"model_path", "map_path", "device", "num_threads"})
+MODEL_PARAMETERS = frozenset({"model_path", "map_path", "device", "num_threads", "precision"})
 # Parameters of the refinement, applied to the next frame.
 REFINE_PARAMETERS = frozenset(
     {
@@ -98,7 +99,19 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
             "map beside it (MODEL.map; none there: NeuroLoc alone), '' = refinement off",
         ),
         ParameterSpec("device", "cpu", f"inference device: {' | '.join(DEVICES)}"),
-        ParameterSpec("num_threads", 0, "CPU threads for inference (0 = torch default)", (0, 256)),
+        ParameterSpec(
+            "num_threads",
+            0,
+            "CPU threads for inference (0 = the fastest of 1, 2, 4 ... cores, timed at load; above the "
+            "core count: a WARN)",
+            (0, 256),
+        ),
+        ParameterSpec(
+            "precision",
+            AUTO,
+            f"{' | '.join(PRECISION_CHOICES)}: auto runs a bf16 file in fp32 on a CPU without native "
+            "bf16 (weights cast at load); fp32 / bf16 force one; as-stored runs the file as written",
+        ),
         ParameterSpec("global_frame_id", "map", "frame_id of every output header"),
         ParameterSpec("base_frame_id", "base_link", "the robot frame whose pose ~/pose reports"),
         ParameterSpec(
@@ -274,6 +287,7 @@ class NodeSettings:
     map_path: str
     device: str
     num_threads: int
+    precision: str
     global_frame_id: str
     base_frame_id: str
     camera_to_base: tuple[float, ...]
@@ -331,6 +345,7 @@ class NodeSettings:
             map_path=_string("map_path", values["map_path"]),
             device=_choice("device", values["device"], DEVICES),
             num_threads=int(numbers["num_threads"]),
+            precision=_choice("precision", values["precision"], PRECISION_CHOICES),
             global_frame_id=values["global_frame_id"],
             base_frame_id=values["base_frame_id"],
             camera_to_base=extrinsic,

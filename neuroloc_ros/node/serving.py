@@ -10,7 +10,7 @@ import torch
 
 from msg_adapters.camera import PinholeCamera
 from neuroloc_ros.errors import NeuroLocError, first_line
-from neuroloc_ros.modelfile.localizer import Localizer
+from neuroloc_ros.modelfile.localizer import LoadLog, Localizer
 from neuroloc_ros.node.params import NodeSettings
 from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL, RefinedLocalizer, default_map_path
 
@@ -38,12 +38,21 @@ class ServingModel:
         return bool(self.localizer.metadata.get("uncertainty"))
 
 
-def load_model(settings: NodeSettings) -> ServingModel:
-    """Load settings.model_path on settings.device and run it once; NeuroLocError if it fails."""
+def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingModel:
+    """Load settings.model_path on settings.device and run it once; NeuroLocError if it fails.
+
+    `log` receives what the Localizer chose at load (precision, threads) and the thread cap below.
+    """
     device = settings.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    localizer = Localizer(settings.model_path, device=device, num_threads=settings.num_threads or None)
+    localizer = Localizer(
+        settings.model_path,
+        device=device,
+        num_threads=settings.num_threads or None,
+        precision=settings.precision,
+        log=log,
+    )
     size = localizer.input_size
     localizer.set_online_memory(False)
     try:
@@ -52,7 +61,23 @@ def load_model(settings: NodeSettings) -> ServingModel:
         raise NeuroLocError(f"{settings.model_path}: test inference failed ({first_line(exc)})") from None
     localizer.set_online_memory(settings.online_memory)
     refined, note = load_site_map(settings, localizer)
+    if refined is not None and not settings.num_threads:
+        note += leave_a_core(localizer)
     return ServingModel(localizer, settings.model_path, refined, note)
+
+
+def leave_a_core(localizer: Localizer) -> str:
+    """Cap a probed thread count at cores - 1 for the refinement's feature thread; what it did, or ''.
+
+    The features of a frame are extracted on their own thread while the network runs
+    (neuroloc_ros.sitemap.pipeline): the network on every core would make the two compete.
+    """
+    cores = localizer.cpu.cores
+    threads = localizer.num_threads
+    if cores < 2 or threads is None or threads < cores:
+        return ""
+    localizer.set_threads(cores - 1)
+    return f"; {cores - 1} inference threads (one of the {cores} cores left to the feature thread)"
 
 
 def load_site_map(settings: NodeSettings, localizer: Localizer) -> tuple[RefinedLocalizer | None, str]:

@@ -12,8 +12,7 @@ from pathlib import Path
 import torch
 
 from neuroloc_ros.errors import NeuroLocError
-
-_CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")  # x86 AVX512-BF16 / AMX, Arm FEAT_BF16
+from neuroloc_ros.modelfile.cpu import BF16_FLAGS, read_cpuinfo
 
 
 def cpu_has_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
@@ -22,12 +21,8 @@ def cpu_has_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
         text = cpuinfo.read_text()
     except OSError:
         return False
-    flags = set()
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip().lower() in ("flags", "features"):
-            flags.update(value.split())
-    return any(flag in flags for flag in _CPU_BF16_FLAGS)
+    _, flags = read_cpuinfo(text)
+    return any(flag in flags for flag in BF16_FLAGS)
 
 
 def check_precision(precision: str, device: torch.device, cpuinfo: Path = Path("/proc/cpuinfo")) -> None:
