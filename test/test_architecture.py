@@ -164,6 +164,11 @@ def layer_violations(edges: dict[str, set[str]], external: dict[str, set[str]]) 
             ),
             "the model-file wing is below data, training, evaluation, node and bag tools",
         ),
+        (
+            ("neuroloc_ros.sitemap",),
+            lambda n: inside(n, (*TRAINING_AND_EVALUATION, *NODE_AND_BAG_TOOLS)),
+            "the site map's stages are below training, evaluation, node and bag tools",
+        ),
     ]
     found = []
     for importer, imported in sorted((a, b) for a, targets in edges.items() for b in targets):
