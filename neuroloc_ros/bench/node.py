@@ -265,18 +265,9 @@ def _cmd(args: argparse.Namespace) -> int:
         bare = BareModel(Path(model), rgb, args.threads)
         bare.sample(args.rounds // 2)
         flood_hz = min(100.0, max(10.0, FLOOD_FACTOR * 1000.0 / bare.median_ms))
-        node, latencies = node_timings(
-            Path(model),
-            rgb,
-            domain,
-            threads=args.threads,
-            frames=args.frames,
-            flood_hz=flood_hz,
-            flood_s=args.flood_s,
-        )
-        refined = None
-        if args.map is not None:
-            refined, _ = node_timings(
+        maps = [None] if args.map is None else [None, Path(args.map)]
+        phases = [
+            node_timings(
                 Path(model),
                 rgb,
                 domain,
@@ -284,8 +275,11 @@ def _cmd(args: argparse.Namespace) -> int:
                 frames=args.frames,
                 flood_hz=flood_hz,
                 flood_s=args.flood_s,
-                site_map=Path(args.map),
+                site_map=site_map,
             )
+            for site_map in maps
+        ]
+        (node, latencies), refined = phases[0], (phases[1][0] if len(phases) > 1 else None)
         bare.sample(args.rounds - args.rounds // 2)
     model_ms = bare.median_ms
     result: dict[str, Any] = {**node, "model_ms": model_ms, "convert_ms": convert_ms(rgb)}
