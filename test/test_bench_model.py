@@ -12,6 +12,12 @@ def test_one_json_has_the_peak_every_form_and_its_own_backbone(capsys):
     assert main(["bench", "model", "--json", *SMALL]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["sgemm"]["gflops_median"] > 1
+    assert result["machine"]["cores"] >= 1
+    assert "torch_capability" in result["machine"]
+    shipped = next(iter(result["shipped"].values()))  # models/demo.pt through Localizer
+    assert shipped["stored"] == "bf16"
+    assert set(shipped["median_ms"]) == {"auto", "fp32", "bf16", "as-stored"}
+    assert shipped["runs_in"]["auto"] == ("bf16" if result["machine"]["native_bf16"] else "fp32")
     assert min(result["gflop"].values()) > 0
     forms = ["fp32", "fp32_frozen", "bf16", "ort_fp32", "int8"] if cpu_has_bf16() else ["fp32", "fp32_frozen"]
     assert set(forms) <= set(result["models"])

@@ -280,7 +280,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def shipped_models(files: list[Path], threads: int, rounds: int) -> dict[str, Any]:
     """Each file through Localizer in each precision it runs in: what runs, median / min ms per frame.
 
-    `as_stored_vs_auto` is how much slower the file as written is than precision auto's choice.
+    `as_stored_vs_auto` is how much slower the file as written is than precision auto's choice;
+    `load_log` what each Localizer said at load (kept out of stdout, which holds the JSON).
     """
     from neuroloc_ros.errors import NeuroLocError
     from neuroloc_ros.modelfile.localizer import Localizer
@@ -288,10 +289,15 @@ def shipped_models(files: list[Path], threads: int, rounds: int) -> dict[str, An
 
     result = {}
     for path in files:
-        loaded = {}
+        loaded, said = {}, []
         for precision in PRECISION_CHOICES:
             try:
-                loaded[precision] = Localizer(path, num_threads=threads, precision=precision)
+                loaded[precision] = Localizer(
+                    path,
+                    num_threads=threads,
+                    precision=precision,
+                    log=lambda _level, line, p=precision, out=said: out.append(f"{p}: {line}"),
+                )
             except NeuroLocError:  # a frozen or ONNX file runs only in its own precision
                 continue
         size = loaded[AS_STORED].input_size
@@ -304,6 +310,7 @@ def shipped_models(files: list[Path], threads: int, rounds: int) -> dict[str, An
             "median_ms": ms["median"],
             "min_ms": ms["min"],
             "as_stored_vs_auto": ms["median"][AS_STORED] / ms["median"][AUTO],
+            "load_log": said,
         }
     return result
 

@@ -245,7 +245,7 @@ class Localizer:
         if self.num_threads is not None and torch.get_num_threads() != self.num_threads:
             torch.set_num_threads(self.num_threads)  # another Localizer (or thread) may have changed it
         optimize = self.device.type != "cpu"
-        with torch.inference_mode(), torch.jit.optimized_execution(optimize):
+        with torch.inference_mode(), torch.jit._fuser.optimized_execution(optimize):
             out = module(torch.from_numpy(np.ascontiguousarray(batch)).to(self.device))
         return {name: value.cpu().numpy() for name, value in out.items()}
 

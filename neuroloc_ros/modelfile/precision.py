@@ -136,7 +136,8 @@ def cast_torchscript(module: torch.jit.ScriptModule, precision: str) -> torch.ji
             module.channels_last = True
             net.to(memory_format=torch.channels_last)
     preserved = [ONLINE_MEMORY_METHOD] if hasattr(module, ONLINE_MEMORY_METHOD) else []
-    return torch.jit.freeze(module.eval(), preserved_attrs=preserved)
+    frozen: torch.jit.ScriptModule = torch.jit.freeze(module.eval(), preserved_attrs=preserved)
+    return frozen
 
 
 def median_ms(run: Callable[[], object], runs: int = PROBE_RUNS) -> float:
