@@ -21,6 +21,7 @@ from torch import Tensor
 
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
+from neuroloc_ros.modelfile.contract import file_mode
 
 FORMAT = "neuroloc_ros/checkpoint/2"
 OLD_FORMAT = "neuroloc_ros/checkpoint/1"
@@ -91,6 +92,7 @@ def save_checkpoint(path: Path, ckpt: Checkpoint) -> None:
     try:
         with os.fdopen(fd, "wb") as handle:
             torch.save(payload, handle)
+        Path(tmp).chmod(file_mode())  # mkstemp's file is 0600: give it the mode of a file written in place
         Path(tmp).replace(path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -127,7 +127,7 @@ def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -
 
     import torch
 
-    from neuroloc_ros.modelfile.contract import METADATA_FILE, weights_sha256
+    from neuroloc_ros.modelfile.contract import METADATA_FILE, seal_metadata, weights_sha256
     from neuroloc_ros.modelfile.reader import read_metadata
 
     folder = tmp_path_factory.mktemp("damaged")
@@ -143,7 +143,7 @@ def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -
         if fix_sha:
             metadata["weights_sha256"] = weights_sha256(module.net)
         out[name] = folder / f"{name}.pt"
-        torch.jit.save(module, str(out[name]), _extra_files={METADATA_FILE: json.dumps(metadata)})
+        torch.jit.save(module, str(out[name]), _extra_files={METADATA_FILE: seal_metadata(metadata)})
     metadata = read_metadata(tiny_model)
     out["linear"] = folder / "linear.pt"
     linear = torch.jit.script(torch.nn.Linear(3, 3))
@@ -151,7 +151,7 @@ def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -
     del metadata["input_size"]
     out["no_input_size"] = folder / "no_input_size.pt"
     module = torch.jit.load(str(tiny_model))
-    torch.jit.save(module, str(out["no_input_size"]), _extra_files={METADATA_FILE: json.dumps(metadata)})
+    torch.jit.save(module, str(out["no_input_size"]), _extra_files={METADATA_FILE: seal_metadata(metadata)})
     return out
 
 

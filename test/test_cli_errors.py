@@ -3,7 +3,6 @@
 No traceback and no warning (torch's included) may reach stderr before that line.
 """
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -35,7 +34,7 @@ def bad(tmp_path_factory: pytest.TempPathFactory, damaged_models: dict[str, Path
     import torch
 
     from neuroloc_ros import bags
-    from neuroloc_ros.modelfile.contract import METADATA_FILE
+    from neuroloc_ros.modelfile.contract import METADATA_FILE, seal_metadata
     from neuroloc_ros.modelfile.reader import read_metadata
 
     folder = tmp_path_factory.mktemp("bad_inputs")
@@ -61,7 +60,7 @@ def bad(tmp_path_factory: pytest.TempPathFactory, damaged_models: dict[str, Path
     del metadata["grid"]
     files["no_grid"] = folder / "no_grid.pt"
     module = torch.jit.load(str(tiny_model))
-    torch.jit.save(module, str(files["no_grid"]), _extra_files={METADATA_FILE: json.dumps(metadata)})
+    torch.jit.save(module, str(files["no_grid"]), _extra_files={METADATA_FILE: seal_metadata(metadata)})
     files["bag"] = folder / "two_images"
     files["no_images"] = folder / "no_images"
     for bag, frames in ((files["bag"], 2), (files["no_images"], 0)):

@@ -16,12 +16,7 @@ The names below are resolved on first use (PEP 562), so importing `contract` imp
 """
 
 import importlib
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained
-    from neuroloc_ros.modelfile.localizer import Localizer, Prediction
-    from neuroloc_ros.modelfile.reader import ModelFile, read_metadata
+from typing import Any
 
 _WHERE = {
     "Localizer": "localizer",

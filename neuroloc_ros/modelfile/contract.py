@@ -8,12 +8,19 @@ METADATA_FILE) or ONNX (`.onnx`, format ONNX_FORMAT, the same JSON in the model'
 under METADATA_FILE). Its `weights_sha256` covers the weights: the state dict of an unfrozen
 file's `net` (`weights_sha256`), the tensor constants and state of a frozen one
 (neuroloc_ros.modelfile.torchscript), the initializers and Constant tensors of an ONNX file
-(`onnx_weights_sha256`).
+(`onnx_weights_sha256`). Its `metadata_sha256` covers the metadata itself (`seal_metadata`):
+files written before it existed have none and are read as the older format, their weights hash
+still checked at load. Neither hash is a signature (whoever edits a file can recompute both): they
+catch damage, and what a file may ask for is bounded by the reader (METADATA_LIMIT, INPUT_SIZES).
+
+Files are written atomically with the mode a plain `open` gives (0o666 less the umask).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -31,7 +38,9 @@ if TYPE_CHECKING:
 __all__ = [
     "FILE_FORMATS",
     "INPUT_NAMES",
+    "INPUT_SIZES",
     "METADATA_FILE",
+    "METADATA_LIMIT",
     "ONLINE_MEMORY_METHOD",
     "ONNX_FORMAT",
     "ONNX_INPUTS",
@@ -40,10 +49,14 @@ __all__ = [
     "TORCHSCRIPT_FORMAT",
     "UNCERTAINTY_OUTPUTS",
     "ExportOptions",
+    "check_outputs",
+    "file_mode",
     "file_sha256",
     "is_onnx_path",
+    "metadata_sha256",
     "onnx_weights_sha256",
     "output_names_of",
+    "seal_metadata",
     "tensors_sha256",
     "weights_sha256",
     "write_atomically",
@@ -61,6 +74,18 @@ POSE_OUTPUTS = ("position", "orientation_wxyz", "grid_center", "grid_index")
 UNCERTAINTY_OUTPUTS = ("covariance", "confidence")
 ONLINE_MEMORY_METHOD = "set_online_memory"
 """The method of a TorchScript file whose Hebbian storage can keep writing at inference."""
+METADATA_LIMIT = 1 << 20
+"""Bytes of metadata JSON a file may carry (a trained model's is a few kB)."""
+INPUT_SIZES = (32, 4096)
+"""The network input sizes S a file may ask for (S x S pixels: 4096 is larger than any camera needs)."""
+_OUTPUT_SHAPES = {
+    "position": (3,),
+    "orientation_wxyz": (4,),
+    "grid_center": (3,),
+    "grid_index": (),
+    "covariance": (6, 6),
+    "confidence": (),
+}
 
 
 @dataclass(frozen=True)
@@ -141,8 +166,52 @@ def onnx_weights_sha256(model: onnx.ModelProto) -> str:
     return digest.hexdigest()
 
 
+def metadata_sha256(metadata: dict[str, Any]) -> str:
+    """sha256 of the metadata's canonical JSON (sorted keys, no spaces) without `metadata_sha256`."""
+    rest = {k: v for k, v in metadata.items() if k != "metadata_sha256"}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def seal_metadata(metadata: dict[str, Any]) -> str:
+    """The metadata as the file stores it: JSON with its own `metadata_sha256`."""
+    return json.dumps({**metadata, "metadata_sha256": metadata_sha256(metadata)}, indent=2)
+
+
+def check_outputs(path: Path, outputs: Any, batch: int) -> None:
+    """NeuroLocError unless `outputs` are a NeuroLoc model's for `batch` images: their names and shapes.
+
+    `outputs` maps names to arrays; the pose outputs must be there and every output of the known
+    names must have its shape. This is how a loaded model's interface is checked: by what one call
+    returns. Its values are the prediction's to check, per frame (localizer.non_finite_frames).
+    """
+    import numpy as np
+
+    if not isinstance(outputs, dict):
+        raise NeuroLocError(f"{path}: not a NeuroLoc model (its test call returned {type(outputs).__name__})")
+    missing = [name for name in POSE_OUTPUTS if name not in outputs]
+    if missing:
+        raise NeuroLocError(f"{path}: not a NeuroLoc model (no output {', '.join(missing)})")
+    for name, shape in _OUTPUT_SHAPES.items():
+        if name in outputs and np.shape(outputs[name]) != (batch, *shape):
+            raise NeuroLocError(
+                f"{path}: not a NeuroLoc model (output {name} has shape {np.shape(outputs[name])}, "
+                f"not {(batch, *shape)})"
+            )
+
+
+def file_mode() -> int:
+    """The mode a new file gets from `open`: 0o666 less the process's umask."""
+    mask = os.umask(0o022)  # read by setting it: os has no getter; restored at once
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def write_atomically(out: Path, save: Callable[[Path], None]) -> Path:
-    """Call save(tmp) on a temporary file beside `out`, then rename it to `out` (never half a file)."""
+    """Call save(tmp) on a temporary file beside `out`, then rename it to `out` (never half a file).
+
+    The temporary file is private (0600) while it is written; `out` gets `file_mode()`, as a file
+    written in place would.
+    """
     out = Path(out)
     if out.is_dir():
         raise NeuroLocError(f"{out}: is a directory, not a model file to write")
@@ -151,6 +220,7 @@ def write_atomically(out: Path, save: Callable[[Path], None]) -> Path:
         tmp = Path(handle.name)
     try:
         save(tmp)
+        tmp.chmod(file_mode())
         tmp.replace(out)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -22,7 +22,6 @@ over the initializers and constant tensors.
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import warnings
 from collections.abc import Iterator
@@ -45,6 +44,7 @@ from neuroloc_ros.modelfile.contract import (
     UNCERTAINTY_OUTPUTS,
     ExportOptions,
     onnx_weights_sha256,
+    seal_metadata,
     write_atomically,
 )
 from neuroloc_ros.modelfile.int8 import quantize_network
@@ -276,7 +276,7 @@ def write_onnx(module: ExportedNeuroLoc, metadata: dict[str, Any], out: Path, op
     model.producer_name = "neuroloc_ros"
     model.producer_version = __version__
     del model.metadata_props[:]
-    onnx.helper.set_model_props(model, {METADATA_FILE: json.dumps(metadata, indent=2)})
+    onnx.helper.set_model_props(model, {METADATA_FILE: seal_metadata(metadata)})
     try:
         onnx.checker.check_model(model, full_check=True)
     except onnx.checker.ValidationError as exc:

@@ -1,6 +1,7 @@
 """The ONNX Runtime session of `Localizer`: load a NeuroLoc ONNX file, check it, run batches.
 
-The file's weights are checked against the sha256 in its metadata before a session is made; a
+The file's weights are checked against the sha256 in its metadata before a session is made, and
+the session is called once on a black image, its outputs checked (contract.check_outputs); a
 model the installed runtime cannot run (a newer opset or IR version, an unknown operator) is one
 line naming the runtime's version and the file's opset. `nchw-float` files get the preprocessing
 of neuroloc_ros.model.preprocess here, so that every file takes uint8 RGB through `Localizer`.
@@ -16,7 +17,7 @@ import torch
 
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.model.preprocess import preprocess
-from neuroloc_ros.modelfile.contract import onnx_weights_sha256, output_names_of
+from neuroloc_ros.modelfile.contract import check_outputs, onnx_weights_sha256, output_names_of
 
 __all__ = ["OnnxModel", "session_options"]
 
@@ -45,7 +46,10 @@ class OnnxModel:
         import onnxruntime as ort
 
         self.path = Path(path)
-        model = onnx.load(str(self.path))
+        try:
+            model = onnx.load(str(self.path))
+        except Exception as exc:  # protobuf's DecodeError, OSError, onnx's own errors
+            raise NeuroLocError(f"{self.path}: not an ONNX file ({first_line(exc)})") from None
         if onnx_weights_sha256(model) != metadata.get("weights_sha256"):
             raise NeuroLocError(
                 f"{self.path}: the weights do not match the sha256 in its metadata (a corrupted file?)"
@@ -75,6 +79,11 @@ class OnnxModel:
         self.size = int(metadata["input_size"])
         self.mean = torch.tensor(norm.get("mean", [0.0] * 3), dtype=torch.float32)
         self.std = torch.tensor(norm.get("std", [1.0] * 3), dtype=torch.float32)
+        try:
+            outputs = self.run(np.zeros((1, self.size, self.size, 3), np.uint8))
+        except RuntimeError as exc:
+            raise NeuroLocError(f"{self.path}: not a NeuroLoc model (its test call failed: {exc})") from None
+        check_outputs(self.path, outputs, 1)
 
     def run(self, batch: np.ndarray) -> dict[str, np.ndarray]:
         """uint8 RGB (B, H, W, 3) -> {output name: array}; RuntimeError with the runtime's reason."""

@@ -15,7 +15,6 @@ state dict of its `net` (neuroloc_ros.modelfile.contract.weights_sha256).
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -28,6 +27,8 @@ from neuroloc_ros.modelfile.contract import (
     ONLINE_MEMORY_METHOD,
     TORCHSCRIPT_FORMAT,
     ExportOptions,
+    check_outputs,
+    seal_metadata,
     tensors_sha256,
     weights_sha256,
     write_atomically,
@@ -55,7 +56,7 @@ def write_torchscript(
     metadata["frozen"] = options.frozen
     metadata["online_memory"] = options.online_memory or not options.frozen
     metadata["weights_sha256"] = sha
-    extra = {METADATA_FILE: json.dumps(metadata, indent=2)}
+    extra = {METADATA_FILE: seal_metadata(metadata)}
     return write_atomically(out, lambda tmp: torch.jit.save(scripted, str(tmp), _extra_files=extra))
 
 
@@ -89,25 +90,48 @@ def frozen_weights_sha256(module: torch.jit.ScriptModule) -> str:
 
 
 def load_torchscript(path: Path, metadata: dict[str, Any], device: torch.device) -> torch.jit.ScriptModule:
-    """torch.jit.load with the checks of a NeuroLoc file: its methods and its weights' sha256.
+    """torch.jit.load with the checks of a NeuroLoc file: its weights' sha256, then one test call.
 
-    A frozen file's sha256 covers its graph's constants; an unfrozen one's the state dict of its `net`.
+    A frozen file's sha256 covers its graph's constants; an unfrozen one's the state dict of its
+    `net` (the metadata's `frozen` picks which: a wrong flag fails the hash). The module is then
+    called on one black `input_size` image, its storage not writing, and what it returns checked
+    (contract.check_outputs): its interface is what it does, not what its metadata says. Any
+    failure is a NeuroLocError of one line.
     """
+    expected = metadata.get("weights_sha256")
+    if not isinstance(expected, str):
+        raise NeuroLocError(f"{path}: not a NeuroLoc model (its metadata has no weights_sha256)")
     try:
         module = torch.jit.load(str(path), map_location=device)
-    except (RuntimeError, ValueError) as exc:
+    except Exception as exc:  # torch raises RuntimeError, ValueError, and others for a foreign archive
         raise NeuroLocError(f"{path}: cannot load the model on {device} ({first_line(exc)})") from None
     module.eval()
     frozen = bool(metadata.get("frozen"))
-    if not frozen and not all(hasattr(module, name) for name in ("net", ONLINE_MEMORY_METHOD)):
-        raise NeuroLocError(f"{path}: not a NeuroLoc module (no net or set_online_memory)")
-    if frozen and metadata.get("online_memory") and not hasattr(module, ONLINE_MEMORY_METHOD):
-        raise NeuroLocError(f"{path}: not a NeuroLoc module (its metadata promises set_online_memory)")
-    expected = metadata.get("weights_sha256")
-    if expected is not None:
+    if not frozen and not isinstance(getattr(module, "net", None), torch.jit.ScriptModule):
+        raise NeuroLocError(f"{path}: not a NeuroLoc module (an unfrozen file without its net)")
+    try:
         actual = frozen_weights_sha256(module) if frozen else weights_sha256(module.net)
-        if actual != expected:
-            raise NeuroLocError(
-                f"{path}: the weights do not match the sha256 in its metadata (a corrupted file?)"
-            )
+    except Exception as exc:  # a module that is not ours can fail in many ways here
+        raise NeuroLocError(f"{path}: not a NeuroLoc module ({first_line(exc)})") from None
+    if actual != expected:
+        raise NeuroLocError(
+            f"{path}: the weights do not match the sha256 in its metadata (a corrupted file?)"
+        )
+    _test_call(path, module, int(metadata["input_size"]), device)
     return module
+
+
+def _test_call(path: Path, module: torch.jit.ScriptModule, size: int, device: torch.device) -> None:
+    """Call `module` once on a black size x size image (storage not writing) and check its outputs."""
+    try:
+        if hasattr(module, ONLINE_MEMORY_METHOD):
+            getattr(module, ONLINE_MEMORY_METHOD)(False)
+        with torch.inference_mode():
+            out = module(torch.zeros((1, size, size, 3), dtype=torch.uint8, device=device))
+            if isinstance(out, dict):
+                out = {str(k): v.detach().float().cpu().numpy() for k, v in out.items()}
+    except Exception as exc:  # whatever a foreign module raises: it cannot serve
+        raise NeuroLocError(
+            f"{path}: not a NeuroLoc module (its test call failed: {first_line(exc)})"
+        ) from None
+    check_outputs(path, out, 1)
