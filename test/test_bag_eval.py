@@ -234,7 +234,7 @@ def test_max_gap_must_be_finite_and_positive(tmp_path: Path, tiny_model: Path, g
 def test_gating_reports_accuracy_before_and_after_the_nodes_gate(tmp_path):
     root = Path(__file__).resolve().parents[1]
     bag, model = root / "bags" / "demo", root / "models" / "demo.pt"
-    args = ["bag-eval", str(bag), "--model", str(model), "--quiet"]
+    args = ["bag-eval", str(bag), "--model", str(model), "--quiet", "--map", "none"]  # the jump checks
     assert main([*args, "--out", str(tmp_path / "off"), "--max-jump-m", "0", "--max-jump-deg", "0"]) == 0
     off = json.loads((tmp_path / "off" / "report.json").read_text())["meta"]["gating"]
     assert off["kept_share"] == 1.0

@@ -110,7 +110,10 @@ def camera_info(camera: PinholeCamera) -> CameraInfo:
 
 
 def test_the_node_adapts_to_camera_info_counts_bad_ones_and_reports_a_mismatch(ros_domain):
-    proc = start_node("-p", f"model_path:={DEMO_MODEL}", "-p", "image_qos:=reliable")
+    # The model's camera contract, without the site map (random images would fall back and be gated).
+    proc = start_node(
+        "-p", f"model_path:={DEMO_MODEL}", "-p", "image_qos:=reliable", "-p", "map_path:=none"
+    )  # fmt: skip
     probe = Probe(ros_domain)
     localizer = Localizer(DEMO_MODEL)
     info = probe.node.create_publisher(

@@ -363,7 +363,8 @@ def test_a_calibrated_model_publishes_each_frames_own_covariance(raw_input, tiny
     probe = raw_input
     calibrated = Localizer(calibrated_model)
     try:
-        assert probe.set(model_path=str(calibrated_model))[0].successful
+        # The published covariance, not the gate, is under test (min_confidence would hold some back).
+        assert all(r.successful for r in probe.set(model_path=str(calibrated_model), min_confidence=0.0))
         published = []
         for seed in (60, 61):
             rgb = scene(seed)
