@@ -248,3 +248,33 @@ def test_the_onnx_online_memory_refusal_advises_what_export_accepts(tmp_path):
     refused = neuroloc("export", "--untrained", "--online-memory", "-o", str(tmp_path / "x.onnx"))
     assert refused.returncode == 2
     assert "needs a TorchScript file" in refused.stderr
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmRSS")
+
+
+def test_a_live_swap_to_a_forged_file_is_refused_and_20_refusals_leave_no_memory_behind(
+    ros_domain, forged, tiny_model
+):
+    from ros_probe import image_msg, scene, serving
+
+    with serving(ros_domain, "-p", f"model_path:={tiny_model}", "-p", "image_qos:=reliable") as probe:
+        probe.pose_for(image_msg(scene(1)))
+        for name in ("frozen_no_sha", "frozen_linear", "wrong_shape", "huge_input", "edited"):
+            result = probe.set(model_path=str(forged[name]))[0]
+            assert not result.successful, name
+            assert "model not swapped" in result.reason
+        probe.pose_for(image_msg(scene(2)))  # still serving the old model
+        before = _rss_mb(probe.proc.pid)
+        for i in range(20):
+            assert not probe.set(model_path=str(forged[("frozen_linear", "wrong_shape")[i % 2]]))[
+                0
+            ].successful
+        probe.pose_for(image_msg(scene(3)))
+        growth = _rss_mb(probe.proc.pid) - before
+        assert probe.proc.returncode is None
+    assert growth < 20.0, f"RSS grew {growth:.1f} MB over 20 refused swaps"
