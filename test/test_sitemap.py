@@ -232,7 +232,57 @@ def test_the_seven_scenes_sample_builds_a_map_and_every_frame_falls_back(sample_
     report = json.loads((tmp_path / "eval" / "report.json").read_text())
     refinement = report["meta"]["refinement"]
     assert refinement["frames"] == 6
-    assert refinement["refined"] == 0
-    methods = report["methods"]
-    alone, refined = methods["NeuroLoc alone"], next(iter(methods.values()))
-    assert refined["median_position_m"] == pytest.approx(alone["median_position_m"])
+    # Every frame is refined or a flagged fallback with NeuroLoc's pose (the demo model knows nothing
+    # of the stairs, so today all six fall back); none is lost or half-refined.
+    assert sum(refinement["by_status"].values()) == 6
+    rows = (tmp_path / "eval" / "per_frame.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    refined_col, error_col = header.index("refined"), header.index("translation_error_m")
+    alone_col = header.index("NeuroLoc_alone_translation_error_m")
+    for row in rows[1:]:
+        values = row.split(",")
+        if float(values[refined_col]) == 0.0:
+            assert float(values[error_col]) == pytest.approx(float(values[alone_col]))
+
+
+def forge(source: Path, out: Path, *, deflate: bool = False, **header_changes: object) -> Path:
+    """`source` with header fields changed and the contents hash recomputed, as an attacker would."""
+    import zipfile
+
+    from neuroloc_ros.modelfile import site_map as contract
+
+    with zipfile.ZipFile(source) as archive:
+        header = json.loads(archive.read("header.json"))
+        entries = {n: archive.read(n) for n in archive.namelist() if n != "header.json"}
+    header.update(header_changes)
+    header["contents_sha256"] = contract._contents_sha256(header, entries)
+    compression = zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED
+    with zipfile.ZipFile(out, "w", compression=compression) as archive:
+        archive.writestr("header.json", json.dumps(header))
+        for name, data in entries.items():
+            archive.writestr(name, data)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("changes", "problem"),
+    [
+        ({"feature": "surf"}, "feature 'surf' is not one of orb, sift"),
+        ({"max_features": "lots"}, "max_features 'lots' is not an integer"),
+        ({"calibration": [1, 2]}, "calibration is not a mapping of finite numbers"),
+        ({"calibration": {"position_scale": -1.0}}, "position_scale -1.0 is not > 0"),
+        ({"camera": [585, 585]}, "camera or build is not a mapping"),
+        ({"build": "abc"}, "camera or build is not a mapping"),
+        ({"feature": "sift"}, "point_descriptor_PD has 32 along D, not 128"),
+    ],
+)
+def test_a_forged_map_header_is_refused_in_one_line(built, tmp_path, changes, problem):
+    bad = forge(built[0], tmp_path / "forged.map", **changes)
+    with pytest.raises(NeuroLocError, match=problem):
+        read_site_map(bad)
+
+
+def test_a_map_with_compressed_entries_is_refused_without_inflating_them(built, tmp_path):
+    bad = forge(built[0], tmp_path / "deflated.map", deflate=True)
+    with pytest.raises(NeuroLocError, match="is compressed"):
+        read_site_map(bad)

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.evaluation.baselines import Retrieval, mean_pose, thumbnails
-from neuroloc_ros.evaluation.metrics import FrameResults
+from neuroloc_ros.evaluation.metrics import FrameResults, refined_uncertainty
 from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.modelfile.localizer import Localizer, NonFiniteOutputError, Prediction, uncertainty_columns
 from neuroloc_ros.sitemap.localize import RefineOptions
@@ -192,7 +192,13 @@ def _evaluate_refined(
         NEUROLOC_ALONE: _stacked(test_set, grid, alone),
         **_baselines(test_set, train_set, grid, queries, progress=progress, meta=meta),
     }
-    model = _stacked(test_set, grid, out, refinement_columns(results))
+    columns = refinement_columns(results)
+    model = _stacked(test_set, grid, out, columns)
+    joined = _concat(out)
+    if joined.covariance is not None and joined.confidence is not None:
+        meta["refinement"]["uncertainty"] = refined_uncertainty(
+            model, joined.covariance, joined.confidence, columns["refined"] > 0
+        )
     return Evaluation(model, baselines, meta)
 
 

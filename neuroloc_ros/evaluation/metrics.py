@@ -258,3 +258,35 @@ def near_fold(true_orientation: np.ndarray, rotation_err: np.ndarray) -> dict[st
     out["mean_ratio"] = float(np.mean(near) / max(np.mean(far), 1e-9)) if both else None
     out["median_ratio"] = float(np.median(near) / max(np.median(far), 1e-9)) if both else None
     return out
+
+
+def ellipsoid_coverage(errors_N3: np.ndarray, covariances_N33: np.ndarray) -> float:
+    """The share of frames whose error lies inside their own 95 % ellipsoid (full 3 x 3 Mahalanobis)."""
+    inverse = np.linalg.inv(covariances_N33)
+    d2 = np.einsum("ni,nij,nj->n", errors_N3, inverse, errors_N3)
+    return float(np.mean(d2 <= CHI2_3_95))
+
+
+def refined_uncertainty(
+    frames: FrameResults, covariances_N66: np.ndarray, confidence: np.ndarray, refined: np.ndarray
+) -> dict[str, Any]:
+    """How well refined frames' own covariance and confidence hold: over all frames and refined ones.
+
+    Coverage is the full Mahalanobis test of each 3 x 3 block (position; rotation about the map axes),
+    the test the covariance is calibrated with; Spearman ranks the confidence against the errors.
+    """
+    position_err, rotation_err = per_frame_errors(frames)
+    e_pos = frames.pred_position - frames.true_position
+    e_rot = rotation_error_vectors(frames.true_orientation, frames.pred_orientation)
+    out: dict[str, Any] = {}
+    for name, keep in (("all", np.ones(len(refined), bool)), ("refined", refined.astype(bool))):
+        if keep.sum() < 2:
+            continue
+        out[name] = {
+            "frames": int(keep.sum()),
+            "inside_95_position": ellipsoid_coverage(e_pos[keep], covariances_N66[keep, :3, :3]),
+            "inside_95_rotation": ellipsoid_coverage(e_rot[keep], covariances_N66[keep, 3:, 3:]),
+            "spearman_confidence_position": spearman(confidence[keep], position_err[keep]),
+            "spearman_confidence_rotation": spearman(confidence[keep], rotation_err[keep]),
+        }
+    return out

@@ -4,8 +4,10 @@ A site map (`.map`) is a zip archive, nothing in it unpickles: `header.json` (fo
 the model file it belongs to, the camera of its keyframe images, the local feature, the
 refinement's covariance calibration, how it was built, the shape and dtype of every array and the
 sha256 of the contents) and one `.npy` entry per array, stored uncompressed so that it loads at
-disk speed. Reading checks every entry's size against the header before reading it (no entry is
-inflated past what the header declares), then the contents hash, then each array's shape.
+disk speed. Reading accepts stored (uncompressed) entries only, so memory is bounded by the file's
+size (at most MAX_MAP_BYTES), checks every entry's size against the header before reading it, then
+the contents hash, then every header field (a crafted file can recompute the hash: the checks, not
+the hash, are the defence) and each array's dtype, shape and values.
 
 Arrays, K keyframes, P points, O observations, D descriptor bytes:
 `keyframe_position_K3` (float64, camera-to-world, metres), `keyframe_orientation_K4` (float64,
@@ -19,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,13 +34,27 @@ from msg_adapters.camera import CameraInfoError, PinholeCamera
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.modelfile.contract import write_atomically
 
-__all__ = ["MAP_FORMAT", "MAP_SUFFIX", "SiteMap", "read_site_map", "write_site_map"]
+__all__ = [
+    "DESCRIPTOR_BYTES",
+    "MAP_FORMAT",
+    "MAP_SUFFIX",
+    "THUMBNAIL_SIZE",
+    "SiteMap",
+    "read_site_map",
+    "write_site_map",
+]
 
 MAP_FORMAT = "neuroloc_ros/sitemap/1"
 MAP_SUFFIX = ".map"
 HEADER = "header.json"
 MAX_HEADER_BYTES = 1 << 20
-MAX_ARRAY_BYTES = 1 << 30
+MAX_MAP_BYTES = 1 << 30
+"""1 GiB: 20 times the goal for 1,000 keyframes."""
+DESCRIPTOR_BYTES = {"orb": 32, "sift": 128}
+"""The local features a map can hold, and the bytes of one descriptor of each."""
+THUMBNAIL_SIZE = (32, 24)
+"""The retrieval thumbnail's width and height (neuroloc_ros.sitemap.thumbnails)."""
+MAX_FEATURES = 100_000
 ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
     "keyframe_position_K3": ("float64", ("K", "3")),
     "keyframe_orientation_K4": ("float64", ("K", "4")),
@@ -107,8 +124,8 @@ def _contents_sha256(header: dict[str, Any], entries: dict[str, bytes]) -> str:
     return digest.hexdigest()
 
 
-def _check_shapes(path: Path, arrays: dict[str, NDArray[Any]]) -> None:
-    sizes: dict[str, int] = {}
+def _check_shapes(path: Path, arrays: dict[str, NDArray[Any]], feature: str) -> None:
+    sizes: dict[str, int] = {"T": THUMBNAIL_SIZE[0] * THUMBNAIL_SIZE[1], "D": DESCRIPTOR_BYTES[feature]}
     for name, (dtype, dims) in ARRAYS.items():
         if name not in arrays:
             raise NeuroLocError(f"{path}: site map has no array {name}")
@@ -124,6 +141,11 @@ def _check_shapes(path: Path, arrays: dict[str, NDArray[Any]]) -> None:
     points, keyframes = sizes["P"], sizes["K"]
     if points == 0:
         raise NeuroLocError(f"{path}: site map has no 3D points (nothing to refine against)")
+    if keyframes < 2:
+        raise NeuroLocError(f"{path}: site map has {keyframes} keyframe (at least 2)")
+    norms = np.linalg.norm(arrays["keyframe_orientation_K4"], axis=1)
+    if not np.all(np.abs(norms - 1.0) < 1e-3):
+        raise NeuroLocError(f"{path}: site map keyframe orientations are not unit quaternions")
     if not all(
         np.isfinite(arrays[n]).all()
         for n in ("keyframe_position_K3", "keyframe_orientation_K4", "point_xyz_P3")
@@ -138,7 +160,8 @@ def _check_shapes(path: Path, arrays: dict[str, NDArray[Any]]) -> None:
 
 def write_site_map(site_map: SiteMap, out: Path) -> Path:
     """Write `site_map` to `out` atomically; returns the path."""
-    _check_shapes(Path(out), site_map.arrays)
+    _check_fields(Path(out), site_map.feature, site_map.max_features, site_map.calibration)
+    _check_shapes(Path(out), site_map.arrays, site_map.feature)
     entries = {f"{name}.npy": _npy_bytes(site_map.arrays[name]) for name in ARRAYS}
     header: dict[str, Any] = {
         "format": MAP_FORMAT,
@@ -180,6 +203,44 @@ def _read_header(path: Path, archive: zipfile.ZipFile) -> dict[str, Any]:
     return header
 
 
+def _check_fields(path: Path, feature: object, max_features: object, calibration: object) -> None:
+    if feature not in DESCRIPTOR_BYTES:
+        raise NeuroLocError(
+            f"{path}: site map feature {feature!r} is not one of {', '.join(DESCRIPTOR_BYTES)}"
+        )
+    if (
+        isinstance(max_features, bool)
+        or not isinstance(max_features, int)
+        or not 1 <= max_features <= MAX_FEATURES
+    ):
+        raise NeuroLocError(
+            f"{path}: site map max_features {max_features!r} is not an integer in 1..{MAX_FEATURES}"
+        )
+    if not isinstance(calibration, dict) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        for v in calibration.values()
+    ):
+        raise NeuroLocError(f"{path}: site map calibration is not a mapping of finite numbers")
+    for scale in ("position_scale", "rotation_scale"):
+        if not calibration.get(scale, 1.0) > 0.0:
+            raise NeuroLocError(f"{path}: site map calibration {scale} {calibration[scale]!r} is not > 0")
+
+
+def _read_entries(path: Path, archive: zipfile.ZipFile, header: dict[str, Any]) -> dict[str, bytes]:
+    declared = header.get("entry_bytes")
+    if not isinstance(declared, dict) or set(declared) != {f"{n}.npy" for n in ARRAYS}:
+        raise NeuroLocError(f"{path}: site map header does not list its arrays")
+    entries: dict[str, bytes] = {}
+    for name, size in declared.items():
+        info = archive.getinfo(name)
+        if info.compress_type != zipfile.ZIP_STORED:
+            raise NeuroLocError(f"{path}: site map entry {name} is compressed (maps store their arrays)")
+        if not isinstance(size, int) or info.file_size != size or info.compress_size != size:
+            raise NeuroLocError(f"{path}: site map entry {name} is not the size its header declares")
+        entries[name] = archive.read(info)
+    return entries
+
+
 def read_site_map(path: Path) -> SiteMap:
     """Read and check a site map; NeuroLocError with one line naming the file and the problem."""
     path = Path(path)
@@ -187,40 +248,45 @@ def read_site_map(path: Path) -> SiteMap:
         raise NeuroLocError(f"{path}: not a regular file, not a site map")
     if not path.is_file():
         raise NeuroLocError(f"{path}: no such site map file")
+    if path.stat().st_size > MAX_MAP_BYTES:
+        raise NeuroLocError(f"{path}: site map of {path.stat().st_size} bytes (at most {MAX_MAP_BYTES})")
     try:
         with zipfile.ZipFile(path) as archive:
             header = _read_header(path, archive)
-            declared = header.get("entry_bytes")
-            if not isinstance(declared, dict) or set(declared) != {f"{n}.npy" for n in ARRAYS}:
-                raise NeuroLocError(f"{path}: site map header does not list its arrays")
-            entries: dict[str, bytes] = {}
-            for name, size in declared.items():
-                info = archive.getinfo(name)
-                if not isinstance(size, int) or info.file_size != size or size > MAX_ARRAY_BYTES:
-                    raise NeuroLocError(f"{path}: site map entry {name} is not the size its header declares")
-                entries[name] = archive.read(info)
-    except (zipfile.BadZipFile, OSError, EOFError, KeyError) as exc:
+            entries = _read_entries(path, archive, header)
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError, NotImplementedError) as exc:
         raise NeuroLocError(f"{path}: site map is corrupt or truncated ({exc})") from None
     if _contents_sha256(header, entries) != header.get("contents_sha256"):
         raise NeuroLocError(f"{path}: site map contents do not match their sha256 (a corrupted file?)")
+    feature, max_features, calibration = (
+        header.get("feature"),
+        header.get("max_features"),
+        header.get("calibration"),
+    )
+    _check_fields(path, feature, max_features, calibration if calibration is not None else {})
     arrays: dict[str, NDArray[Any]] = {}
     for name in ARRAYS:
         try:
-            arrays[name] = np.lib.format.read_array(io.BytesIO(entries[f"{name}.npy"]), allow_pickle=False)
+            arrays[name] = np.lib.format.read_array(
+                io.BytesIO(entries.pop(f"{name}.npy")), allow_pickle=False
+            )
         except ValueError as exc:
             raise NeuroLocError(f"{path}: site map array {name} is unreadable ({exc})") from None
-    _check_shapes(path, arrays)
+    _check_shapes(path, arrays, str(feature))
+    camera_fields, build = header.get("camera"), header.get("build")
+    if not isinstance(camera_fields, dict) or not isinstance(build, dict | None):
+        raise NeuroLocError(f"{path}: site map camera or build is not a mapping")
     try:
-        camera = PinholeCamera.from_dict(header.get("camera") or {})
+        camera = PinholeCamera.from_dict(camera_fields)
     except CameraInfoError as exc:
         raise NeuroLocError(f"{path}: site map {exc}") from None
     return SiteMap(
         model_sha256=str(header.get("model_sha256", "")),
         camera=camera,
-        feature=str(header.get("feature", "")),
-        max_features=int(header.get("max_features", 0)),
+        feature=str(feature),
+        max_features=int(str(max_features)),
         arrays=arrays,
-        calibration={str(k): float(v) for k, v in (header.get("calibration") or {}).items()},
-        build=dict(header.get("build") or {}),
+        calibration={str(k): float(v) for k, v in (calibration or {}).items()},
+        build=dict(build or {}),
         contents_sha256=str(header["contents_sha256"]),
     )

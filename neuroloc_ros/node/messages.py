@@ -13,7 +13,7 @@ from geometry_msgs.msg import Pose, PoseStamped, PoseWithCovarianceStamped
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker
 
-from msg_adapters.pose import compose, wxyz_to_xyzw, xyzw_to_wxyz
+from msg_adapters.pose import compose, quat_to_matrix, wxyz_to_xyzw, xyzw_to_wxyz
 from neuroloc_ros.modelfile.localizer import Prediction
 from neuroloc_ros.node.camera import CameraVerdict
 from neuroloc_ros.node.params import NodeSettings, covariance_diagonal
@@ -77,15 +77,25 @@ def robot_pose(prediction: Prediction, const: OutputConstants) -> tuple[np.ndarr
     )
 
 
-def frame_covariance(settings: NodeSettings, prediction: Prediction, constant: list[float]) -> list[float]:
-    """The frame's 6 x 6 covariance, row-major.
+def frame_covariance(settings: NodeSettings, prediction: Prediction, const: OutputConstants) -> list[float]:
+    """The frame's 6 x 6 covariance of the base pose, row-major.
 
-    The model's per-frame one when it has it and pose_covariance_diagonal asks for the model's,
-    else the constant (the parameter, or the validation RMS errors squared).
+    The model's (or the refinement's) per-frame one when it has it and pose_covariance_diagonal asks
+    for the model's, else the constant (the parameter, or the validation RMS errors squared). A
+    per-frame covariance is of the camera pose; the base's position moves with the camera's rotation
+    by the lever arm a = R_wc t_cb: J = [[I, -[a]x], [0, I]], covariance J C J^T (the rotation,
+    about the map axes, is the same).
     """
     if not settings.uses_model_covariance or prediction.covariance is None:
-        return constant
-    return prediction.covariance[0].ravel().tolist()
+        return const.covariance
+    lever = quat_to_matrix(prediction.orientation_wxyz[0]) @ np.asarray(
+        const.extrinsic_position, dtype=np.float64
+    )
+    jacobian = np.eye(6)
+    jacobian[:3, 3:] = -np.array(
+        [[0.0, -lever[2], lever[1]], [lever[2], 0.0, -lever[0]], [-lever[1], lever[0], 0.0]]
+    )
+    return (jacobian @ prediction.covariance[0] @ jacobian.T).ravel().tolist()
 
 
 def pose_msg(header: Header, position: Sequence[float], wxyz: Sequence[float]) -> PoseStamped:

@@ -412,7 +412,11 @@ class NeuroLocNode(LifecycleNode):
         s = self.settings
         const = self._output_constants(model)
         position, wxyz = messages.robot_pose(prediction, const)
-        self._collector.offer(position, wxyz)
+        unverified = model.refined is not None and (
+            prediction.confidence is None or prediction.confidence[0] <= 0
+        )
+        if not unverified:  # with a site map, relocalization averages verified poses only
+            self._collector.offer(position, wxyz)
         header = Header(stamp=stamp, frame_id=s.global_frame_id)
         pose = messages.pose_msg(header, position, wxyz)
         confidence = None if prediction.confidence is None else float(prediction.confidence[0])
@@ -422,7 +426,7 @@ class NeuroLocNode(LifecycleNode):
             self.stats.gated(verdict.check, verdict.reason)
             return
         self._outputs["pose"].publish(pose)
-        covariance = messages.frame_covariance(s, prediction, const.covariance)
+        covariance = messages.frame_covariance(s, prediction, const)
         self._outputs["pose_cov"].publish(
             messages.pose_with_covariance_msg(header, position, wxyz, covariance)
         )

@@ -4,9 +4,9 @@ Stages, each in its own module: keyframes by pose spacing (keyframes.py), local 
 (features.py), pairs of keyframes near in pose, matched and triangulated from their known poses
 (triangulate.py). The refinement's covariance is calibrated on the held-out tail of each training
 sequence (the model-selection tail, never a test split): a map of the keyframes outside the tail
-refines NeuroLoc's poses of the tail frames, and the scales make the 95 % ellipsoids of the
-position and of the rotation hold 95 % of those frames. The map written is then built from all
-keyframes.
+(and more than two spacings from it in its own sequence) refines NeuroLoc's poses of the tail
+frames, and the scales make the 95 % ellipsoids of the position and of the rotation hold 95 % of
+those frames. The map written is then built from all keyframes.
 """
 
 from __future__ import annotations
@@ -30,9 +30,11 @@ from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.modelfile.contract import file_sha256
 from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.modelfile.site_map import SiteMap
-from neuroloc_ros.sitemap.features import LocalFeatures, make_extractor, to_grey
-from neuroloc_ros.sitemap.keyframes import select_keyframes
+from neuroloc_ros.sitemap.features import NORMS, LocalFeatures, make_extractor, to_grey
+from neuroloc_ros.sitemap.geometry import optical_axes
+from neuroloc_ros.sitemap.keyframes import axis_angles_deg, select_keyframes
 from neuroloc_ros.sitemap.localize import Refiner
+from neuroloc_ros.sitemap.pipeline import MAX_CAMERA_DIFFERENCE
 from neuroloc_ros.sitemap.thumbnails import thumbnail
 from neuroloc_ros.sitemap.triangulate import Points, TriangulationOptions, triangulate_keyframes
 
@@ -43,7 +45,7 @@ log = logging.getLogger(__name__)
 CHI2_3DOF_95 = 7.8147
 MAX_CALIBRATION_FRAMES = 80
 MIN_CALIBRATION_FRAMES = 10
-MAX_CAMERA_DIFFERENCE = 0.01
+FEW_CALIBRATION_FRAMES = 40
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,7 @@ class _Keyframes:
             positions_K3=self.dataset.positions()[frames],
             orientations_K4=self.dataset.orientations()[frames],
             k=self.camera.matrix(),
-            norm=make_extractor(self.options.feature, 1).norm,
+            norm=NORMS[self.options.feature],
             options=self.options.triangulation,
             progress=bar.update,
             depths=None if self.depths is None else [self.depths[i] for i in subset.tolist()],
@@ -170,6 +172,12 @@ def _calibrate(
     bar.close()
     refined = len(errors)
     summary = {"frames": float(len(frames)), "refined": float(refined)}
+    if MIN_CALIBRATION_FRAMES <= refined < FEW_CALIBRATION_FRAMES:
+        log.warning(
+            "site map: the covariance is calibrated on %d tail frames only (its 95 %% quantile is then "
+            "close to their maximum); a longer tail (--calibration-tail) calibrates it better",
+            refined,
+        )
     if refined < MIN_CALIBRATION_FRAMES:
         log.warning(
             "site map: only %d of %d tail frames refined; the covariance stays uncalibrated",
@@ -209,6 +217,27 @@ def _features(
     return features, np.stack(thumbs).astype(np.float32), depths if any_depth else None
 
 
+def _away_from(
+    frames: NDArray[np.int64], tail: list[int], dataset: PoseDataset, options: MapOptions
+) -> NDArray[np.int64]:
+    """Keyframes (indices into `frames`) neither in the tail nor within two spacings of a tail frame.
+
+    A tail frame then meets the calibration map as a new pass would: the keyframes of its own
+    sequence right before it are left out, those of other passes stay.
+    """
+    positions, axes = dataset.positions(), optical_axes(dataset.orientations())
+    keep = []
+    for i, frame in enumerate(frames.tolist()):
+        if frame in tail:
+            continue
+        near = np.linalg.norm(positions[tail] - positions[frame], axis=1) < 2 * options.spacing_m
+        turned = axis_angles_deg(axes[tail], axes[frame]) < 2 * options.spacing_deg
+        same = np.array([dataset.frames[t].sequence == dataset.frames[frame].sequence for t in tail])
+        if not np.any(near & turned & same):
+            keep.append(i)
+    return np.asarray(keep, dtype=np.int64)
+
+
 def build_site_map(
     dataset: PoseDataset, model: Path, options: MapOptions | None = None, *, progress: bool = True
 ) -> SiteMap:
@@ -237,7 +266,7 @@ def build_site_map(
         dataset, localizer, camera, options, file_sha256(model), frames, features, thumbs, depths
     )
     _, tail = dataset.tail_split(options.holdout)
-    head = np.flatnonzero(~np.isin(frames, tail))
+    head = _away_from(frames, tail, dataset, options)
     calibration: dict[str, float] = {"position_scale": 1.0, "rotation_scale": 1.0}
     if len(head) >= 2:
         head_points = keyframes.triangulate(head, progress, "triangulating (calibration map)")

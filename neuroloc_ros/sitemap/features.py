@@ -1,9 +1,9 @@
 """Local features (extract stage): keypoints and descriptors of one image, behind one small interface.
 
-Two OpenCV extractors: SIFT (float descriptors stored as uint8, matched by L2; patent-free since
-2020, in opencv-python-headless) and ORB (binary, matched by Hamming). SIFT is the default: on the
-demo scene it localizes more frames, more precisely, at a cost that fits the frame budget (README
-"Refinement: SIFT or ORB", `neuroloc bench refine`).
+Two OpenCV extractors: ORB (binary, matched by Hamming) and SIFT (float descriptors stored as
+uint8, matched by L2; patent-free since 2020, in opencv-python-headless). ORB is the default: on the
+demo scene's training tail it refines more frames than SIFT at an eighth of its cost
+(docs/deviations/refinement.md).
 """
 
 from __future__ import annotations
@@ -15,9 +15,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EXTRACTORS", "Extractor", "LocalFeatures", "make_extractor", "to_grey"]
+from neuroloc_ros.modelfile.site_map import DESCRIPTOR_BYTES
 
-EXTRACTORS = ("sift", "orb")
+__all__ = ["EXTRACTORS", "NORMS", "Extractor", "LocalFeatures", "make_extractor", "to_grey"]
+
+EXTRACTORS = tuple(DESCRIPTOR_BYTES)
+NORMS = {"orb": cv2.NORM_HAMMING, "sift": cv2.NORM_L2}
+"""The cv2 norm each feature's descriptors are matched by."""
 
 
 @dataclass(frozen=True)
@@ -69,7 +73,7 @@ class SiftExtractor:
     def extract(self, grey: NDArray[np.uint8]) -> LocalFeatures:
         """SIFT keypoints and their 128-byte descriptors."""
         keypoints, descriptors = self._sift.detectAndCompute(grey, None)
-        return _features(keypoints, descriptors, 128)
+        return _features(keypoints, descriptors, DESCRIPTOR_BYTES["sift"])
 
 
 class OrbExtractor:
@@ -84,7 +88,7 @@ class OrbExtractor:
     def extract(self, grey: NDArray[np.uint8]) -> LocalFeatures:
         """ORB keypoints and their 32-byte binary descriptors."""
         keypoints, descriptors = self._orb.detectAndCompute(grey, None)
-        return _features(keypoints, descriptors, 32)
+        return _features(keypoints, descriptors, DESCRIPTOR_BYTES["orb"])
 
 
 def make_extractor(name: str, max_features: int) -> Extractor:

@@ -17,7 +17,6 @@ __all__ = [
     "optical_axes",
     "pose_from_rvec",
     "project",
-    "rvec_from_pose",
 ]
 
 F64 = NDArray[np.float64]
@@ -28,13 +27,6 @@ def camera_from_world(position: F64, wxyz: F64) -> tuple[F64, F64]:
     r_wc = quat_to_matrix(wxyz)
     r_cw = r_wc.T
     return r_cw, -r_cw @ np.asarray(position, dtype=np.float64)
-
-
-def rvec_from_pose(position: F64, wxyz: F64) -> tuple[F64, F64]:
-    """OpenCV's (rvec, tvec) of a camera-to-world pose."""
-    r_cw, t_cw = camera_from_world(position, wxyz)
-    rvec, _ = cv2.Rodrigues(r_cw)
-    return rvec.reshape(3), t_cw
 
 
 def pose_from_rvec(rvec: F64, tvec: F64) -> tuple[F64, F64]:

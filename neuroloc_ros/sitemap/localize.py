@@ -24,7 +24,7 @@ from msg_adapters.camera import PinholeCamera
 from msg_adapters.pose import quat_to_matrix, rotation_error_deg
 from neuroloc_ros.modelfile.site_map import SiteMap
 from neuroloc_ros.sitemap.features import Extractor, LocalFeatures, make_extractor, to_grey
-from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, pose_from_rvec, rvec_from_pose
+from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, pose_from_rvec
 from neuroloc_ros.sitemap.keyframes import nearest_keyframes
 from neuroloc_ros.sitemap.matching import match_descriptors
 from neuroloc_ros.sitemap.thumbnails import thumbnail
@@ -167,7 +167,7 @@ class Refiner:
         `camera` is the live image's (default: the map's); an image of another size than the camera
         falls back.
         """
-        camera = camera or self.map.camera
+        o, camera = self.options, camera or self.map.camera  # options read once: one frame, one setting
         if rgb.shape[:2] != (camera.height, camera.width):
             return Refinement(
                 "wrong_size",
@@ -183,20 +183,22 @@ class Refiner:
             return Refinement(
                 "few_matches", f"{len(features)} features, {len(points)} map points", keyframes=kf
             )
-        qi, pi = match_descriptors(
-            features.descriptors_ND, self._descriptors[points], self.extractor.norm, ratio=self.options.ratio
-        )
-        matches = len(qi)
-        if matches < self.options.min_inliers:
+        try:
+            qi, pi = match_descriptors(
+                features.descriptors_ND, self._descriptors[points], self.extractor.norm, ratio=o.ratio
+            )
+        except cv2.error as exc:
             return Refinement(
-                "few_matches",
-                f"{matches} matches < {self.options.min_inliers}",
-                matches=matches,
-                keyframes=kf,
+                "degenerate", f"matching failed ({str(exc).strip().splitlines()[-1]})", keyframes=kf
+            )
+        matches = len(qi)
+        if matches < o.min_inliers:
+            return Refinement(
+                "few_matches", f"{matches} matches < {o.min_inliers}", matches=matches, keyframes=kf
             )
         xyz = self._xyz[points[pi]]
         uv = features.keypoints_N2[qi].astype(np.float64)
-        return self._solve(xyz, uv, camera.matrix(), (position, wxyz), matches=matches, kf=kf)
+        return self._solve(xyz, uv, camera.matrix(), (position, wxyz), o, matches=matches, kf=kf)
 
     def _solve(
         self,
@@ -204,26 +206,22 @@ class Refiner:
         uv: NDArray[np.float64],
         k: NDArray[np.float64],
         prior: tuple[NDArray[np.float64], NDArray[np.float64]],
+        o: RefineOptions,
         *,
         matches: int,
         kf: tuple[int, ...],
     ) -> Refinement:
-        o = self.options
         prior_position, prior_wxyz = prior
 
         def fallback(status: str, reason: str, inliers: int = 0) -> Refinement:
             return Refinement(status, reason, matches=matches, inliers=inliers, keyframes=kf)
 
-        rvec0, tvec0 = rvec_from_pose(prior_position, prior_wxyz)
         try:
             ok, rvec, tvec, inliers = cv2.solvePnPRansac(
                 xyz,
                 uv,
                 k,
                 None,
-                rvec0.copy(),
-                tvec0.copy(),
-                useExtrinsicGuess=False,
                 iterationsCount=1000,
                 reprojectionError=o.ransac_error_px,
                 confidence=0.9999,
@@ -289,4 +287,7 @@ class Refiner:
         covariance = sigma2 * np.linalg.inv(information)
         scale = np.sqrt(np.r_[[self._scale_position] * 3, [self._scale_rotation] * 3])
         covariance = covariance * np.outer(scale, scale)
-        return 0.5 * (covariance + covariance.T)
+        covariance = 0.5 * (covariance + covariance.T)
+        if not np.isfinite(covariance).all() or np.linalg.eigvalsh(covariance).min() <= 0.0:
+            return None
+        return covariance

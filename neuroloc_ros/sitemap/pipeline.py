@@ -9,7 +9,7 @@ covariance the model's, or the node's constant one) with confidence 0: unverifie
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -129,8 +129,11 @@ class RefinedLocalizer:
         features = self._pool.submit(self.refiner.features, rgb)
         try:
             prediction = self.localizer.predict(rgb if model_rgb is None else model_rgb)
-        finally:
-            extracted = features.result()
+        except BaseException:
+            features.cancel()
+            wait([features])  # the network's error is the one raised, after the thread is done
+            raise
+        extracted = features.result()
         refinement = self.refiner.refine(
             rgb, prediction.position[0], prediction.orientation_wxyz[0], camera, extracted
         )

@@ -6,9 +6,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from neuroloc_ros.modelfile.site_map import THUMBNAIL_SIZE
+
 __all__ = ["THUMBNAIL", "thumbnail"]
 
-THUMBNAIL = (32, 24)
+THUMBNAIL = THUMBNAIL_SIZE
 
 
 def thumbnail(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:

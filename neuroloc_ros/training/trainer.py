@@ -105,12 +105,7 @@ def split_validation(
             raise NeuroLocError("train config: validation 'test' needs the dataset's test split")
         return everything, test_set, list(range(len(test_set)))
     fraction = validation_fraction(cfg.validation)
-    train, held = [], []
-    for seq in train_set.sequences():
-        members = [i for i, f in enumerate(train_set.frames) if f.sequence == seq]
-        cut = len(members) - max(1, math.ceil(fraction * len(members)))
-        train += members[:cut]
-        held += members[cut:]
+    train, held = train_set.tail_split(fraction)
     if not train:
         raise NeuroLocError(f"train config: validation {cfg.validation!r} leaves no training frames")
     return train, train_set, held
