@@ -147,5 +147,10 @@ def test_installed_node_serves_the_bundled_model_from_the_ament_index(
     bundled = workspace / "install" / PACKAGE / "share" / PACKAGE / "models" / "demo.pt"
     assert probe.get("model_path") == str(bundled)
     assert str(bundled) in proc.output()
+    # ... and the bundled site map beside it (map_path auto), found in the same share folder.
+    assert f"refining against site map {bundled.with_suffix('.map')}" in proc.output()
+    # A random image cannot be verified against the map: its fallback pose is held back by the
+    # default gate (confidence 0), so the gate's confidence check is switched off to see it served.
+    assert probe.set(min_confidence=0.0)[0].successful
     pose = probe.pose_for(image_msg(scene(0)))
     assert pose.header.frame_id == "map"

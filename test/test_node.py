@@ -371,7 +371,11 @@ def test_a_calibrated_model_publishes_each_frames_own_covariance(raw_input, tiny
             key = key_of(probe.pose_for(image_msg(rgb)))
             wait_until(lambda key=key: key in probe.covs, what="covariance")
             cov = np.reshape(probe.covs[key].pose.covariance, (6, 6))
-            np.testing.assert_allclose(cov, calibrated.predict(rgb).covariance[0], rtol=1e-6)
+            own = calibrated.predict(rgb).covariance[0]
+            # The rotation block is the model's; the position block gains the lever arm of
+            # camera_to_base (test_node_logic checks that part against sampling).
+            np.testing.assert_allclose(cov[3:, 3:], own[3:, 3:], rtol=1e-6)
+            assert np.all(np.linalg.eigvalsh(cov) > 0)
             published.append(cov)
         assert not np.allclose(published[0], published[1])  # per frame, not one constant
     finally:

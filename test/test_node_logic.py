@@ -136,3 +136,39 @@ def test_diagnostics_go_to_error_while_every_frame_fails():
         diagnostic_status("n", "h", "active", stats.snapshot(), {}, loaded=False).level
         == DiagnosticStatus.ERROR
     )
+
+
+def test_a_frames_covariance_follows_the_camera_to_base_lever_arm_as_sampling_does():
+    from dataclasses import replace
+
+    from msg_adapters.pose import compose, quat_multiply
+    from neuroloc_ros.modelfile.localizer import Prediction
+    from neuroloc_ros.node.messages import OutputConstants, frame_covariance
+    from neuroloc_ros.node.params import NodeSettings, parameter_specs
+
+    settings = NodeSettings.from_values({spec.name: spec.default for spec in parameter_specs()})
+    settings = replace(settings, camera_to_base=(0.3, -0.1, 0.5, 0.0, 0.0, 0.0, 1.0))
+    camera_q = np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2])
+    rng = np.random.default_rng(0)
+    root = rng.normal(size=(6, 6)) * np.r_[[0.02] * 3, [0.01] * 3][:, None]
+    camera_cov = root @ root.T + 1e-6 * np.eye(6)
+    prediction = Prediction(
+        position=np.zeros((1, 3)),
+        orientation_wxyz=camera_q[None],
+        grid_center=np.zeros((1, 3)),
+        grid_index=np.zeros(1, np.int64),
+        covariance=camera_cov[None],
+    )
+    extrinsic_p, extrinsic_q = np.array([0.3, -0.1, 0.5]), np.array([1.0, 0.0, 0.0, 0.0])
+    const = OutputConstants(extrinsic_p, extrinsic_q, [0.0] * 36, (1.0, 1.0, 1.0))
+    published = np.reshape(frame_covariance(settings, prediction, const), (6, 6))
+    # Sample camera poses from their covariance (position, rotation about the map axes) and compose.
+    samples = rng.multivariate_normal(np.zeros(6), camera_cov, size=40000)
+    base = []
+    for delta in samples:
+        angle = np.linalg.norm(delta[3:])
+        turn = np.r_[np.cos(angle / 2), np.sin(angle / 2) * delta[3:] / max(angle, 1e-12)]
+        base.append(compose(delta[:3], quat_multiply(turn, camera_q), extrinsic_p, extrinsic_q)[0])
+    empirical = np.cov(np.array(base).T)
+    np.testing.assert_allclose(published[:3, :3], empirical, atol=2e-5)
+    np.testing.assert_allclose(published[3:, 3:], camera_cov[3:, 3:])

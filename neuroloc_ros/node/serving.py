@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,7 +15,9 @@ from neuroloc_ros.modelfile.localizer import LoadLog, Localizer
 from neuroloc_ros.node.params import NodeSettings
 from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL, RefinedLocalizer, default_map_path
 
-__all__ = ["ServingModel", "load_model", "load_site_map"]
+__all__ = ["HeldLog", "ServingModel", "load_model", "load_site_map"]
+
+LOG = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -41,8 +44,10 @@ class ServingModel:
 def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingModel:
     """Load settings.model_path on settings.device and run it once; NeuroLocError if it fails.
 
-    `log` receives what the Localizer chose at load (precision, threads) and the thread cap below.
+    `log` receives what the Localizer chose at load (precision, threads) and the thread cap below,
+    once everything loaded: a file that fails says so in one line, without them.
     """
+    held = HeldLog()
     device = settings.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -51,7 +56,7 @@ def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingMod
         device=device,
         num_threads=settings.num_threads or None,
         precision=settings.precision,
-        log=log,
+        log=held,
     )
     size = localizer.input_size
     localizer.set_online_memory(False)
@@ -61,9 +66,32 @@ def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingMod
         raise NeuroLocError(f"{settings.model_path}: test inference failed ({first_line(exc)})") from None
     localizer.set_online_memory(settings.online_memory)
     refined, note = load_site_map(settings, localizer)
+    held.release(log or LOG.log)
     if refined is not None and not settings.num_threads:
         note += leave_a_core(localizer)
     return ServingModel(localizer, settings.model_path, refined, note)
+
+
+class HeldLog:
+    """A LoadLog that holds its lines until `release`, then passes them and every later one on."""
+
+    def __init__(self) -> None:
+        self._lines: list[tuple[int, str]] = []
+        self._target: LoadLog | None = None
+
+    def __call__(self, level: int, message: str) -> None:
+        """Log now if released, else keep the line."""
+        if self._target is None:
+            self._lines.append((level, message))
+        else:
+            self._target(level, message)
+
+    def release(self, target: LoadLog) -> None:
+        """Pass the held lines to `target`, and every line from now on."""
+        self._target = target
+        for level, message in self._lines:
+            target(level, message)
+        self._lines.clear()
 
 
 def leave_a_core(localizer: Localizer) -> str:
