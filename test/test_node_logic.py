@@ -141,7 +141,7 @@ def test_diagnostics_go_to_error_while_every_frame_fails():
 def test_a_frames_covariance_follows_the_camera_to_base_lever_arm_as_sampling_does():
     from dataclasses import replace
 
-    from msg_adapters.pose import compose, quat_multiply
+    from msg_adapters.pose import compose
     from neuroloc_ros.modelfile.localizer import Prediction
     from neuroloc_ros.node.messages import OutputConstants, frame_covariance
     from neuroloc_ros.node.params import NodeSettings, parameter_specs
@@ -162,13 +162,18 @@ def test_a_frames_covariance_follows_the_camera_to_base_lever_arm_as_sampling_do
     extrinsic_p, extrinsic_q = np.array([0.3, -0.1, 0.5]), np.array([1.0, 0.0, 0.0, 0.0])
     const = OutputConstants(extrinsic_p, extrinsic_q, [0.0] * 36, (1.0, 1.0, 1.0))
     published = np.reshape(frame_covariance(settings, prediction, const), (6, 6))
-    # Sample camera poses from their covariance (position, rotation about the map axes) and compose.
+    # Sample camera poses from their covariance (position, rotation about the map axes) and compose:
+    # base = camera position + exp(rotation) R_wc t_cb (Rodrigues' formula, all samples at once).
     samples = rng.multivariate_normal(np.zeros(6), camera_cov, size=40000)
-    base = []
-    for delta in samples:
-        angle = np.linalg.norm(delta[3:])
-        turn = np.r_[np.cos(angle / 2), np.sin(angle / 2) * delta[3:] / max(angle, 1e-12)]
-        base.append(compose(delta[:3], quat_multiply(turn, camera_q), extrinsic_p, extrinsic_q)[0])
-    empirical = np.cov(np.array(base).T)
+    angle = np.linalg.norm(samples[:, 3:], axis=1, keepdims=True)
+    axis = samples[:, 3:] / np.maximum(angle, 1e-12)
+    arm = compose(np.zeros(3), camera_q, extrinsic_p, extrinsic_q)[0]  # R_wc t_cb
+    turned = (
+        arm * np.cos(angle)
+        + np.cross(axis, arm) * np.sin(angle)
+        + axis * (axis @ arm)[:, None] * (1 - np.cos(angle))
+    )
+    base = samples[:, :3] + turned
+    empirical = np.cov(base.T)
     np.testing.assert_allclose(published[:3, :3], empirical, atol=2e-5)
     np.testing.assert_allclose(published[3:, 3:], camera_cov[3:, 3:])
