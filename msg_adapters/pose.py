@@ -122,6 +122,16 @@ def quat_to_rotvec(q: ArrayLike) -> Array:
     return rotvec
 
 
+def rotation_error_vectors(true_orientation: ArrayLike, pred_orientation: ArrayLike) -> Array:
+    """Rotation vectors (N, 3), radians, of q_pred q_true^-1: the error about the world (map) axes.
+
+    World axes, because the node reports the orientation covariance of a pose in the map frame.
+    """
+    return quat_to_rotvec(
+        quat_multiply(canonical(pred_orientation), quat_conjugate(canonical(true_orientation)))
+    )
+
+
 def rotation_error_deg(q_true: ArrayLike, q_pred: ArrayLike) -> Array:
     """Angle 2 acos(|q . q_hat|) between unit quaternions (..., 4), in degrees."""
     dot = np.abs(np.sum(canonical(q_true) * canonical(q_pred), axis=-1))

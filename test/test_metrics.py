@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from msg_adapters.pose import quat_multiply
+from msg_adapters.pose import quat_multiply, rotation_error_vectors
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.evaluation.baselines import Retrieval, mean_orientation, thumbnail
-from neuroloc_ros.evaluation.metrics import FrameResults, rotation_error_vectors, summarize
+from neuroloc_ros.evaluation.metrics import FrameResults, summarize
 
 IDENTITY = [1.0, 0.0, 0.0, 0.0]
 

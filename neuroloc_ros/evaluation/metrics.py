@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from msg_adapters.pose import canonical, quat_conjugate, quat_multiply, quat_to_rotvec, rotation_error_deg
+from msg_adapters.pose import canonical, rotation_error_deg, rotation_error_vectors
 from neuroloc_ros.errors import NeuroLocError
 
 CHI2_3_95 = 7.814727903251178  # 0.95 quantile of chi-square, 3 degrees of freedom
@@ -101,16 +101,6 @@ def _column(a: ArrayLike, name: str, n: int) -> np.ndarray:
 def translation_errors(true_position: ArrayLike, pred_position: ArrayLike) -> np.ndarray:
     """Euclidean distance (N,) in metres."""
     return np.linalg.norm(np.asarray(pred_position, float) - np.asarray(true_position, float), axis=-1)
-
-
-def rotation_error_vectors(true_orientation: ArrayLike, pred_orientation: ArrayLike) -> np.ndarray:
-    """Rotation vectors (N, 3), radians, of q_pred q_true^-1: the error about the world (map) axes.
-
-    World axes, because the node reports the orientation covariance of a pose in the map frame.
-    """
-    return quat_to_rotvec(
-        quat_multiply(canonical(pred_orientation), quat_conjugate(canonical(true_orientation)))
-    )
 
 
 def per_frame_errors(frames: FrameResults) -> tuple[np.ndarray, np.ndarray]:

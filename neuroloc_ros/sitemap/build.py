@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from msg_adapters.camera import PinholeCamera, camera_difference
-from msg_adapters.pose import quat_conjugate, quat_multiply, quat_to_rotvec
+from msg_adapters.pose import rotation_error_vectors
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.modelfile.contract import file_sha256
@@ -137,13 +137,6 @@ class _Keyframes:
         )
 
 
-def _rotation_error_vectors(
-    true_wxyz: NDArray[np.float64], pred_wxyz: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Rotation vectors (radians, about the map axes) taking the true orientation to the predicted one."""
-    return quat_to_rotvec(quat_multiply(pred_wxyz, quat_conjugate(true_wxyz)))
-
-
 def _calibrate(
     refiner: Refiner,
     dataset: PoseDataset,
@@ -164,7 +157,7 @@ def _calibrate(
         assert result.position is not None
         assert result.orientation_wxyz is not None
         e_pos = result.position - dataset.frames[i].position
-        e_rot = _rotation_error_vectors(dataset.frames[i].orientation_wxyz, result.orientation_wxyz)
+        e_rot = rotation_error_vectors(dataset.frames[i].orientation_wxyz, result.orientation_wxyz)
         cov = result.covariance_66
         d2_position.append(float(e_pos @ np.linalg.solve(cov[:3, :3], e_pos)))
         d2_rotation.append(float(e_rot @ np.linalg.solve(cov[3:, 3:], e_rot)))

@@ -36,10 +36,11 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
+from msg_adapters.pose import rotation_error_vectors
 from neuroloc_ros.checkpoint import Checkpoint, PoseStats, load_checkpoint, save_checkpoint
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.evaluation.metrics import FrameResults, rotation_error_vectors, summarize
+from neuroloc_ros.evaluation.metrics import FrameResults, summarize
 from neuroloc_ros.interrupt import Interrupted, deferred_sigint
 from neuroloc_ros.model import GridSpec, NeuroLocLoss, build_model, load_backbone_weights
 from neuroloc_ros.model.rotation import rotation_to_quat
