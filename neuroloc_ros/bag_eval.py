@@ -178,7 +178,12 @@ def bag_eval(
     """
     from tqdm import tqdm
 
-    from neuroloc_ros.modelfile.localizer import Localizer, NonFiniteOutputError, uncertainty_columns
+    from neuroloc_ros.modelfile.localizer import (
+        Localizer,
+        NonFiniteOutputError,
+        Prediction,
+        uncertainty_columns,
+    )
 
     if batch_size < 1:
         raise NeuroLocError(f"--batch-size {batch_size} must be at least 1")
@@ -202,23 +207,20 @@ def bag_eval(
     refined = None if map_path is None else RefinedLocalizer(localizer, map_path)
     rows: RefinementRows | None = None if refined is None else RefinementRows(grid)
     stream = ImageStream(bag, image_topic, 1 if refined else batch_size, None if refined else camera.adapt)
+
+    def run(batch: Batch) -> Prediction:
+        """The batch's published predictions: the model's, or (one image) the refined frame's."""
+        if refined is None or rows is None:
+            return localizer.predict(batch.rgb)
+        rgb = batch.rgb[0]
+        located = refined.locate(rgb, camera.contract.live, camera.adapt(rgb))
+        rows.add(batch.bag_times_ns[0], batch.stamps_ns[0], located)
+        return located.published
+
     try:
         for batch in prefetch(stream):
-            if refined is not None and rows is not None:
-                rgb, bag_time, stamp = batch.rgb[0], batch.bag_times_ns[0], batch.stamps_ns[0]
-                located = refined.locate(rgb, camera.contract.live, camera.adapt(rgb))
-                rows.add(bag_time, stamp, located)
-                pred = located.published
-                for key, values in uncertainty_columns(pred).items():
-                    uncertainty.setdefault(key, []).extend(values.tolist())
-                predictions.add(
-                    bag_time, stamp, pred.position[0], pred.orientation_wxyz[0], pred.grid_index[0]
-                )
-                writer.write(bag_time, stamp, pred.position[0], pred.orientation_wxyz[0])
-                bar.update(1)
-                continue
             try:
-                pred = localizer.predict(batch.rgb)
+                pred = run(batch)
             except NonFiniteOutputError as exc:
                 stamp = batch.stamps_ns[exc.frames[0]]
                 raise NeuroLocError(

@@ -47,6 +47,7 @@ from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 from neuroloc_ros.sitemap.localize import Refiner
 from neuroloc_ros.sitemap.pipeline import check_site_map, resolve_map_path
+from neuroloc_ros.sitemap.thumbnails import thumbnail
 
 LOG = logging.getLogger(__name__)
 RUNNING_NODE = "neuroloc"  # the node --no-start talks to
@@ -315,7 +316,7 @@ def map_baselines(
     for _, msg in bags.iter_messages(bag, image_topic):
         stamp = bags.stamp_ns(msg)
         if stamp in wanted:
-            images[stamp] = refiner.retrieve(bags.rgb_of(msg))
+            images[stamp] = refiner.retrieve(thumbnail(bags.rgb_of(msg)))
     alone, retrieval, missing = Predictions(), Predictions(), 0
     for i, stamp in enumerate(predictions.stamps_ns):
         bag_time = predictions.bag_times_ns[i]

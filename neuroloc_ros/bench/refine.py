@@ -88,7 +88,7 @@ def refine_timings(model: Path, site_map: Path, images: list[np.ndarray], thread
             for rgb, prior, found in zip(images, priors, features, strict=True):
                 start = time.perf_counter()
                 outcome = refined.refiner.refine(
-                    rgb, prior.position[0], prior.orientation_wxyz[0], None, found
+                    rgb, prior.position[0], prior.orientation_wxyz[0], features=found
                 )
                 refine_times.append((time.perf_counter() - start) * 1e3)
                 if r == 0:

@@ -189,12 +189,12 @@ def _evaluate_refined(
     meta["site_map"] = {"path": str(refined.map_path), **refined.site_map.describe()}
     meta["refinement"] = refinement_summary(results)
     baselines = {
-        NEUROLOC_ALONE: _stacked(test_set, grid, alone),
+        NEUROLOC_ALONE: _stacked(test_set, grid, _concat(alone)),
         **_baselines(test_set, train_set, grid, queries, progress=progress, meta=meta),
     }
     columns = refinement_columns(results)
-    model = _stacked(test_set, grid, out, columns)
     joined = _concat(out)
+    model = _stacked(test_set, grid, joined, columns)
     if joined.covariance is not None and joined.confidence is not None:
         meta["refinement"]["uncertainty"] = refined_uncertainty(
             model, joined.covariance, joined.confidence, columns["refined"] > 0
@@ -205,14 +205,10 @@ def _evaluate_refined(
 def _stacked(
     test_set: PoseDataset,
     grid: GridSpec,
-    predictions: list[Prediction],
+    joined: Prediction,
     extra: dict[str, np.ndarray] | None = None,
 ) -> FrameResults:
-    columns: dict[str, np.ndarray] = dict(extra or {})
-    if all(p.covariance is not None and p.confidence is not None for p in predictions):
-        for key, values in uncertainty_columns(_concat(predictions)).items():
-            columns[key] = values
-    joined = _concat(predictions)
+    columns = {**(extra or {}), **uncertainty_columns(joined)}
     return _results(
         test_set, grid, joined.position, joined.orientation_wxyz, joined.grid_index, extra=columns
     )

@@ -131,9 +131,9 @@ class Refiner:
         return self.extractor.extract(to_grey(rgb))
 
     def candidates(
-        self, rgb: NDArray[np.uint8], position: NDArray[np.float64], wxyz: NDArray[np.float64]
+        self, thumb: NDArray[np.float32], position: NDArray[np.float64], wxyz: NDArray[np.float64]
     ) -> NDArray[np.int64]:
-        """Keyframes near NeuroLoc's pose, then those nearest in thumbnail, without repeats."""
+        """Keyframes near NeuroLoc's pose, then those nearest the image's thumbnail, without repeats."""
         o = self.options
         axis = optical_axes(wxyz[None])[0]
         near = nearest_keyframes(
@@ -146,12 +146,12 @@ class Refiner:
         )
         if o.retrieval_candidates <= 0:
             return near
-        similar = np.argsort(-(self._thumbnails @ thumbnail(rgb)), kind="stable")[: o.retrieval_candidates]
+        similar = np.argsort(-(self._thumbnails @ thumb), kind="stable")[: o.retrieval_candidates]
         return np.asarray(list(dict.fromkeys([*near.tolist(), *similar.tolist()])), dtype=np.int64)
 
-    def retrieve(self, rgb: NDArray[np.uint8]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The retrieval baseline over the map: the pose of the keyframe nearest in thumbnail."""
-        nearest = int(np.argmax(self._thumbnails @ thumbnail(rgb)))
+    def retrieve(self, thumb: NDArray[np.float32]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The retrieval baseline over the map: the pose of the keyframe nearest the image's thumbnail."""
+        nearest = int(np.argmax(self._thumbnails @ thumb))
         return self._positions[nearest], self.map.arrays["keyframe_orientation_K4"][nearest]
 
     def refine(
@@ -159,13 +159,15 @@ class Refiner:
         rgb: NDArray[np.uint8],
         position: NDArray[np.float64],
         wxyz: NDArray[np.float64],
+        *,
         camera: PinholeCamera | None = None,
         features: LocalFeatures | None = None,
+        thumb: NDArray[np.float32] | None = None,
     ) -> Refinement:
         """Refine NeuroLoc's pose (position, w-first quaternion) of `rgb`; never raises on bad geometry.
 
         `camera` is the live image's (default: the map's); an image of another size than the camera
-        falls back.
+        falls back. `features` and `thumb` (its thumbnail) are computed here unless given.
         """
         o, camera = self.options, camera or self.map.camera  # options read once: one frame, one setting
         if rgb.shape[:2] != (camera.height, camera.width):
@@ -173,7 +175,7 @@ class Refiner:
                 "wrong_size",
                 f"image {rgb.shape[1]}x{rgb.shape[0]} is not the camera's {camera.width}x{camera.height}",
             )
-        keyframes = self.candidates(rgb, position, wxyz)
+        keyframes = self.candidates(thumbnail(rgb) if thumb is None else thumb, position, wxyz)
         if len(keyframes) == 0:
             return Refinement("no_keyframes", "no keyframe looks the way NeuroLoc's pose does")
         points = np.unique(np.concatenate([self._points_of[i] for i in keyframes]))

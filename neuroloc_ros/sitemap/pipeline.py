@@ -23,6 +23,7 @@ from neuroloc_ros.modelfile.localizer import Localizer, Prediction
 from neuroloc_ros.modelfile.reader import validation_variances
 from neuroloc_ros.modelfile.site_map import MAP_SUFFIX, SiteMap, read_site_map
 from neuroloc_ros.sitemap.localize import FALLBACKS, REFINED, Refinement, RefineOptions, Refiner
+from neuroloc_ros.sitemap.thumbnails import thumbnail
 
 __all__ = [
     "MAP_BESIDE_MODEL",
@@ -133,15 +134,20 @@ class RefinedLocalizer:
             features.cancel()
             wait([features])  # the network's error is the one raised, after the thread is done
             raise
-        extracted = features.result()
+        extracted, thumb = features.result(), thumbnail(rgb)
         refinement = self.refiner.refine(
-            rgb, prediction.position[0], prediction.orientation_wxyz[0], camera, extracted
+            rgb,
+            prediction.position[0],
+            prediction.orientation_wxyz[0],
+            camera=camera,
+            features=extracted,
+            thumb=thumb,
         )
         return Located(
             prediction,
             refinement,
             published(prediction, refinement, self.localizer),
-            self.refiner.retrieve(rgb),
+            self.refiner.retrieve(thumb),
         )
 
 
