@@ -2,13 +2,14 @@
 
 For one image and NeuroLoc's pose of it: the keyframes nearest that pose (and those nearest in the
 retrieval thumbnail) give the candidate 3D points; the image's local features are matched to them
-(ratio test), `cv2.solvePnPRansac` finds the inliers, `cv2.solvePnPRefineLM` refines on them (twice,
-re-collecting the inliers in between). The pose's covariance is the Gauss-Newton one of the
-reprojection residuals, sigma^2 (J^T J)^-1 with J over the world-frame position and rotation (the
-convention of the node's covariance: x y z in m^2, rotation about the map axes in rad^2), scaled by
-the map's calibration. Anything short of a verified pose is a fallback with its reason, never a
-half-refined pose: too few matches or inliers, a degenerate or non-finite solution, or a refined
-pose further from NeuroLoc's than the thresholds allow.
+(ratio test), `cv2.solvePnPRansac` (USAC: P3P samples, MSAC scores) finds the inliers,
+`cv2.solvePnPRefineLM` refines on them (twice, re-collecting the inliers in between). The pose's
+covariance is the Gauss-Newton one of the reprojection residuals, sigma^2 (J^T J)^-1 with J over
+the world-frame position and rotation (the convention of the node's covariance: x y z in m^2,
+rotation about the map axes in rad^2), scaled by the map's calibration. Anything short of a
+verified pose is a fallback with its reason, never a half-refined pose: too few matches or inliers,
+a degenerate or non-finite solution, or a refined pose further from NeuroLoc's than the thresholds
+allow.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ REFINED = "refined"
 FALLBACKS = ("wrong_size", "no_keyframes", "few_matches", "few_inliers", "degenerate", "far_from_neuroloc")
 """Why a frame fell back: image not the camera's size, no candidate keyframe, too few matches or
 inliers, a degenerate or non-finite solution, a refined pose too far from NeuroLoc's."""
+RANSAC_CONFIDENCE = 0.9999
+RANSAC_MAX_ITERATIONS = 1000
+RANSAC_SEED = 0
 CONFIDENCE_SIGMA_M = 0.05
 """The calibrated position sigma at which a refined pose's confidence is 0.5."""
 
@@ -103,6 +107,26 @@ def _world_jacobian(
             signed.append(pixels.reshape(-1))
         columns.append((signed[0] - signed[1]) / 2e-5)
     return np.stack(columns, axis=1)
+
+
+def _ransac(o: RefineOptions) -> cv2.UsacParams:
+    """OpenCV's USAC for PnP: P3P samples scored by MSAC, a fixed seed (the same frame, the same pose).
+
+    Three points a sample instead of EPnP's five: at 45 % inliers ~100 samples reach 0.9999
+    confidence where five-point samples need ~500. On the training tail (AMD EPYC, AVX2) the
+    refinement's p90 fell from 38.6 to 24.2 ms (max 76.5 to 31.1 ms) with the same poses (60 of 60
+    refined, median 1.6 cm, p95 4.9 cm either way). LM refines the pose afterwards.
+    """
+    params = cv2.UsacParams()
+    params.threshold = o.ransac_error_px
+    params.confidence = RANSAC_CONFIDENCE
+    params.maxIterations = RANSAC_MAX_ITERATIONS
+    params.sampler = cv2.SAMPLING_UNIFORM
+    params.score = cv2.SCORE_METHOD_MSAC
+    params.loMethod = cv2.LOCAL_OPTIM_NULL
+    params.final_polisher = cv2.NONE_POLISHER
+    params.randomGeneratorState = RANSAC_SEED
+    return params
 
 
 class Refiner:
@@ -219,16 +243,7 @@ class Refiner:
             return Refinement(status, reason, matches=matches, inliers=inliers, keyframes=kf)
 
         try:
-            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-                xyz,
-                uv,
-                k,
-                None,
-                iterationsCount=1000,
-                reprojectionError=o.ransac_error_px,
-                confidence=0.9999,
-                flags=cv2.SOLVEPNP_EPNP,
-            )
+            ok, _, rvec, tvec, inliers = cv2.solvePnPRansac(xyz, uv, k.copy(), None, params=_ransac(o))
         except cv2.error:
             return fallback("degenerate", "PnP failed on degenerate matches")
         if not ok or inliers is None or len(inliers) < o.min_inliers:
