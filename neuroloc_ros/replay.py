@@ -43,6 +43,7 @@ from neuroloc_ros.bag_scoring import (
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.modelfile.site_map import read_site_map
+from neuroloc_ros.node import heap
 from neuroloc_ros.node.gating import GateSettings
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 from neuroloc_ros.sitemap.localize import Refiner
@@ -429,8 +430,9 @@ def replay(
             bar.set_postfix(served=served, refresh=False)
 
         try:
-            sent = publish_bag(client, source, rate=rate, lossless=lossless, on_sent=on_sent)
-            drain(client, sent)
+            with heap.settled():  # no full collection of this process's heap between send and arrival
+                sent = publish_bag(client, source, rate=rate, lossless=lossless, on_sent=on_sent)
+                drain(client, sent)
         finally:
             bar.close()
     finally:

@@ -32,6 +32,7 @@ from neuroloc_ros import bags
 from neuroloc_ros.argtypes import ros_domain_id
 from neuroloc_ros.bench.machine import bench_json
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.node import heap
 from neuroloc_ros.resources import bundled
 from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
 
@@ -200,15 +201,16 @@ def node_timings(
         _warm_up(monitor, proc)
         time.sleep(1.0)
         monitor.arrivals.clear()
-        monitor.play(LATENCY_HZ, frames / LATENCY_HZ, f"latency at {LATENCY_HZ:g} Hz")
-        time.sleep(2.0)
-        latencies = np.array([lat for _, lat in monitor.arrivals]) * 1e3
-        if len(latencies) == 0:
-            raise NeuroLocError("neuroloc_node served no frame at 5 Hz")
-        monitor.arrivals.clear()
-        start = time.monotonic()
-        monitor.play(flood_hz, flood_s, f"flood at {flood_hz:.0f} Hz")
-        end = time.monotonic()
+        with heap.settled():  # this process's full collections off the arrival times
+            monitor.play(LATENCY_HZ, frames / LATENCY_HZ, f"latency at {LATENCY_HZ:g} Hz")
+            time.sleep(2.0)
+            latencies = np.array([lat for _, lat in monitor.arrivals]) * 1e3
+            if len(latencies) == 0:
+                raise NeuroLocError("neuroloc_node served no frame at 5 Hz")
+            monitor.arrivals.clear()
+            start = time.monotonic()
+            monitor.play(flood_hz, flood_s, f"flood at {flood_hz:.0f} Hz")
+            end = time.monotonic()
         counted = [t for t, _ in monitor.arrivals if start + 1.0 <= t <= end]
     finally:
         monitor.close()

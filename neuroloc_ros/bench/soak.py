@@ -1,6 +1,6 @@
 """`neuroloc bench soak`: neuroloc_node served for N minutes at its sustained rate, with faults.
 
-The node runs as its own process (gating off, since the frames alternate between scenes). After a
+The node runs as its own process (gating and site map off, since the frames alternate between scenes). After a
 warm-up, a short flood measures its sustained rate (poses per second with a frame always waiting,
 as `bench node` does); the soak then plays frames at SOAK_FACTOR x that rate for N minutes:
 - mostly good rgb8 frames (--size, default 320 x 240), the bench image and crops of it, in turn;
@@ -42,6 +42,7 @@ from neuroloc_ros.argtypes import positive_float, ros_domain_id
 from neuroloc_ros.bench.machine import bench_json
 from neuroloc_ros.bench.node import START_TIMEOUT_S, PoseMonitor, _warm_up, bench_image
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.node import heap
 from neuroloc_ros.ros_client import NodeProcess, isolated_environment, node_command
 
 SOAK_FACTOR = 0.9
@@ -333,7 +334,10 @@ def run_soak(
     """Start the node, warm it up, measure its rate, soak it; the summary (see the module's doc)."""
     seconds, rgb = 60.0 * minutes, soak_image(size)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # this process's side too
-    params = {"model_path": model, "num_threads": threads, "max_jump_m": 0.0, "max_jump_deg": 0.0}
+    # The soak's frames are not of the model's site: no map (models/demo.map would make every frame
+    # a fallback), and the gate off, as in `bench node`.
+    params = {"model_path": model, "map_path": "none", "num_threads": threads}
+    params |= {"min_confidence": 0.0, "max_jump_m": 0.0, "max_jump_deg": 0.0}
     proc = NodeProcess(node_command(params), isolated_environment(domain))
     monitor = SoakMonitor(domain)
     exit_code = None
@@ -347,7 +351,8 @@ def run_soak(
         before = monitor.counts_after(time.monotonic())
         monitor.arrivals.clear()
         every = min(param_every, seconds / len(CHANGES))
-        log = soak(monitor, proc, rgb, rate_hz=rate, seconds=seconds, param_every=every)
+        with heap.settled():  # this process's full collections off the arrival times
+            log = soak(monitor, proc, rgb, rate_hz=rate, seconds=seconds, param_every=every)
         time.sleep(1.0)  # the last poses arrive
         after = monitor.counts_after(time.monotonic(), timeout=0.0 if log.crashed_at else 5.0)
         arrivals = list(monitor.arrivals)

@@ -37,7 +37,7 @@ from visualization_msgs.msg import Marker
 from msg_adapters.image import ImageConversionError, message_to_rgb
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.modelfile.localizer import Prediction
-from neuroloc_ros.node import messages
+from neuroloc_ros.node import heap, messages
 from neuroloc_ros.node.camera import CameraContract, CameraVerdict
 from neuroloc_ros.node.gating import Gate
 from neuroloc_ros.node.launch_args import check_params_files
@@ -160,6 +160,8 @@ class NeuroLocNode(LifecycleNode):
                 old, self._model = self._model, model
             if old.refined is not None:
                 old.refined.close()
+            del old
+            heap.settle()  # the old model collected, the new one out of the collector's way
             self._announce(model, "now serving")
         else:
             if self._model is not None and "online_memory" in changed:
@@ -216,6 +218,7 @@ class NeuroLocNode(LifecycleNode):
             "grid_index": publisher(Int32, "~/grid_index", POSE_QOS),
             "initial_pose": publisher(PoseWithCovarianceStamped, "/initialpose", POSE_QOS),
         }
+        heap.settle()
         self._announce(self._model, "configured")
         return super().on_configure(state)
 
