@@ -70,6 +70,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         quiet=args.quiet,
         map=MAP_BESIDE_MODEL,  # models/demo.map, the node's default
         precision=args.precision,
+        compare_in_process=True,  # the live latency beside the same frames' in one process
         **GateSettings()._asdict(),  # the node's default gate
     )
     run_replay(replay_args)

@@ -336,6 +336,49 @@ def map_baselines(
     return {NEUROLOC_ALONE: alone, RETRIEVAL_KEYFRAMES: retrieval}
 
 
+def in_process_ms(
+    bag: Path,
+    image_topic: str,
+    stamps: set[int],
+    *,
+    model: Path,
+    site_map: Path | None,
+    precision: str,
+) -> list[float]:
+    """Milliseconds per image of the frames `stamps` through the node's model and map in this process.
+
+    Loaded as the node loads them (`serving.load_model`: precision, thread probe, a core left to the
+    feature thread), timed from the decoded image to the prediction: what the node's worker computes
+    per frame, without DDS, the executor and the other process.
+    """
+    from neuroloc_ros.node.serving import load_model, node_settings
+
+    settings = node_settings(
+        model_path=str(Path(model).resolve()),
+        map_path=str(Path(site_map).resolve()) if site_map is not None else "none",
+        precision=precision,
+        online_memory=False,
+    )
+    serving = load_model(settings, log=lambda _level, _line: None)
+    run = serving.localizer.predict if serving.refined is None else serving.refined.locate
+    times: list[float] = []
+    try:
+        with heap.settled():
+            for _, msg in bags.iter_messages(bag, image_topic):
+                if bags.stamp_ns(msg) not in stamps:
+                    continue
+                rgb = bags.rgb_of(msg)
+                if not times:
+                    run(rgb)  # warm-up, as the node's test run at load
+                start = time.perf_counter()
+                run(rgb)
+                times.append(1e3 * (time.perf_counter() - start))
+    finally:
+        if serving.refined is not None:
+            serving.refined.close()
+    return times
+
+
 @dataclass
 class ReplayResult:
     """What a replay did: the summary (None without metrics), live statistics and damage."""
@@ -361,12 +404,14 @@ def replay(
     site_map: str | Path = "none",
     progress: bool = True,
     precision: str = "auto",
+    compare_in_process: bool = False,
 ) -> ReplayResult:
     """Replay the bag's images through the node; write the report, live.json and node.log.
 
     With a `site_map` ('auto': the model's map beside it, if there) the node refines against it;
     the report then has NeuroLoc's own poses (~/pose_unrefined) and retrieval over the map's
-    keyframes as rows beside the node's.
+    keyframes as rows beside the node's. `compare_in_process` times the served frames through the
+    same model and map in this process afterwards (live.json's `in_process_*`).
     """
     from tqdm import tqdm
 
@@ -447,6 +492,14 @@ def replay(
     live = live_statistics(sent, client.received)
     live.update({"rate": rate, "lossless": lossless, "node_started": start_node, "node_exit_code": exit_code})
     live["ros_domain_id"] = domain
+    if compare_in_process and start_node and live["served"]:
+        served = {s.stamp_ns for s in sent if s.stamp_ns in client.received.poses}
+        local = np.array(
+            in_process_ms(bag, image_topic, served, model=model, site_map=map_path, precision=precision)
+        )
+        live["in_process_p50_ms"] = float(np.percentile(local, 50))
+        live["in_process_p90_ms"] = float(np.percentile(local, 90))
+        live["live_over_in_process_p50_ms"] = live["latency_p50_ms"] - live["in_process_p50_ms"]
     (out / "live.json").write_text(json.dumps(live, indent=2) + "\n")
     predictions, latency_ms, kept = served_frames(sent, client.received, grid)
     baselines = (
@@ -488,12 +541,19 @@ def format_live(live: dict[str, Any]) -> str:
         value = live.get(key)
         return "-" if value is None else f"{value:.1f}{unit}"
 
-    return (
+    line = (
         f"live: {live['served']}/{live['sent']} served (drop rate {100 * live['drop_rate']:.1f}%), "
         f"input {number('input_rate_hz', ' Hz')}, output {number('output_rate_hz', ' Hz')}, latency "
         f"p50 {number('latency_p50_ms', ' ms')}, p90 {number('latency_p90_ms', ' ms')}, "
         f"max {number('latency_max_ms', ' ms')}"
     )
+    if "in_process_p50_ms" in live:
+        line += (
+            f"\nin one process, the same frames through the node's model and map: p50 "
+            f"{number('in_process_p50_ms', ' ms')}, p90 {number('in_process_p90_ms', ' ms')}; live adds "
+            f"{number('live_over_in_process_p50_ms', ' ms')} at p50 (DDS, decoding, the executor, publishing)"
+        )
+    return line
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -518,6 +578,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="use a running node (subscribed to the image topic) in the current ROS environment",
     )
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N images")
+    parser.add_argument(
+        "--compare-in-process",
+        action="store_true",
+        help="afterwards, time the served frames through the same model and map in this process",
+    )
     parser.add_argument("--out", type=Path, default=Path("out/replay"), help="report folder (%(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=_cmd_replay)
@@ -540,6 +605,7 @@ def run_replay(args: argparse.Namespace) -> ReplayResult:
         site_map=args.map,
         progress=not args.quiet,
         precision=args.precision,
+        compare_in_process=args.compare_in_process,
     )
     print(format_live(result.live))
     print(f"outputs in {args.out}")

@@ -12,10 +12,10 @@ import torch
 from msg_adapters.camera import PinholeCamera
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.modelfile.localizer import LoadLog, Localizer
-from neuroloc_ros.node.params import NodeSettings
+from neuroloc_ros.node.params import NodeSettings, parameter_specs
 from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL, RefinedLocalizer, default_map_path
 
-__all__ = ["HeldLog", "ServingModel", "load_model", "load_site_map"]
+__all__ = ["HeldLog", "ServingModel", "load_model", "load_site_map", "node_settings"]
 
 LOG = logging.getLogger(__name__)
 
@@ -39,6 +39,15 @@ class ServingModel:
     def has_uncertainty(self) -> bool:
         """The file's outputs include a calibrated per-frame covariance and confidence."""
         return bool(self.localizer.metadata.get("uncertainty"))
+
+
+def node_settings(**values: object) -> NodeSettings:
+    """The node's settings with its defaults where `values` has none (checked as the node does)."""
+    defaults: dict[str, object] = {spec.name: spec.default for spec in parameter_specs()}
+    unknown = set(values) - set(defaults)
+    if unknown:
+        raise ValueError(f"not neuroloc_node parameters: {', '.join(sorted(unknown))}")
+    return NodeSettings.from_values(defaults | values)
 
 
 def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingModel:

@@ -49,6 +49,10 @@ class RefineOptions:
 
     candidates: int = 8
     retrieval_candidates: int = 4
+    query_features: int = 1000
+    """Features of the live image (at most the map's own per keyframe): on the training tail 1,000
+    refine as 2,000 do (60 of 60 tail frames, median 1.65 against 1.61 cm, the same p95), and the
+    matching of the demo bag's most textured frames takes 28 instead of 39 ms."""
     max_candidate_angle_deg: float = 60.0
     ratio: float = 0.85
     ransac_error_px: float = 6.0
@@ -135,7 +139,7 @@ class Refiner:
     def __init__(self, site_map: SiteMap, options: RefineOptions | None = None) -> None:
         self.map = site_map
         self.options = options or RefineOptions()
-        self.extractor: Extractor = make_extractor(site_map.feature, site_map.max_features)
+        self._extractors: dict[int, Extractor] = {}
         a = site_map.arrays
         self._positions = a["keyframe_position_K3"]
         self._axes = optical_axes(a["keyframe_orientation_K4"])
@@ -149,6 +153,14 @@ class Refiner:
         )
         self._scale_position = float(site_map.calibration.get("position_scale", 1.0))
         self._scale_rotation = float(site_map.calibration.get("rotation_scale", 1.0))
+
+    @property
+    def extractor(self) -> Extractor:
+        """The live image's extractor: the map's feature, `options.query_features` of them at most."""
+        count = min(self.options.query_features, self.map.max_features)
+        if count not in self._extractors:  # a plain dict: the worst race builds one twice
+            self._extractors[count] = make_extractor(self.map.feature, count)
+        return self._extractors[count]
 
     def features(self, rgb: NDArray[np.uint8]) -> LocalFeatures:
         """The image's local features (the expensive part; the node runs it beside the network)."""

@@ -25,27 +25,18 @@ def match_descriptors(
     empty = np.zeros(0, np.int64), np.zeros(0, np.int64)
     if len(query_QD) == 0 or len(train_TD) < 2:
         return empty
+    hamming = norm == cv2.NORM_HAMMING
     query, train = (
-        (query_QD, train_TD)
-        if norm == cv2.NORM_HAMMING
-        else (
-            query_QD.astype(np.float32),
-            train_TD.astype(np.float32),
-        )
+        (query_QD, train_TD) if hamming else (query_QD.astype(np.float32), train_TD.astype(np.float32))
     )
-    matcher = cv2.BFMatcher(norm)
-    pairs = matcher.knnMatch(query, train, k=2)
-    q_idx, t_idx = [], []
-    for pair in pairs:
-        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            q_idx.append(pair[0].queryIdx)
-            t_idx.append(pair[0].trainIdx)
-    if not q_idx:
-        return empty
-    q, t = np.asarray(q_idx, np.int64), np.asarray(t_idx, np.int64)
-    if mutual:
-        back = matcher.match(train[t], query)
-        nearest = np.array([m.trainIdx for m in sorted(back, key=lambda m: m.queryIdx)], np.int64)
-        keep = nearest == q
+    dtype = cv2.CV_32S if hamming else cv2.CV_32F
+    # The two nearest train descriptors of each query one as arrays (BFMatcher's knnMatch, without
+    # a Python object per pair): distances (Q, 2), indices (Q, 2).
+    distance, nearest = cv2.batchDistance(query, train, dtype, normType=norm, K=2)
+    keep = (nearest[:, 1] >= 0) & (distance[:, 0] < ratio * distance[:, 1])
+    q, t = np.flatnonzero(keep).astype(np.int64), nearest[keep, 0].astype(np.int64)
+    if mutual and len(q):
+        _, back = cv2.batchDistance(train[t], query, dtype, normType=norm, K=1)
+        keep = back[:, 0] == q
         q, t = q[keep], t[keep]
     return q, t
