@@ -99,7 +99,7 @@ def save_checkpoint(path: Path, ckpt: Checkpoint) -> None:
         raise
 
 
-def _is_torchscript(path: Path) -> bool:
+def is_torchscript(path: Path) -> bool:
     """Whether `path` is a TorchScript archive (torch.jit.save), judged by its zip entries."""
     try:
         with zipfile.ZipFile(path) as archive:
@@ -115,7 +115,7 @@ def read_torch_file(path: Path, what: str) -> Any:
     corrupt or foreign file raise a one-line NeuroLocError "PATH: not a readable WHAT (...)".
     """
     path = Path(path)
-    if _is_torchscript(path):
+    if is_torchscript(path):
         raise NeuroLocError(f"{path}: not a readable {what} (it is an exported TorchScript model)")
     try:
         with warnings.catch_warnings():

@@ -83,7 +83,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.untrained == (args.checkpoint is not None):
         raise NeuroLocError("export: give either CHECKPOINT or --untrained")
     options = cli_options(args)
-    from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained
+    from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained, weights_of
 
     if args.untrained:
         out = export_untrained(
@@ -97,9 +97,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             options=options,
         )
     else:
-        from neuroloc_ros.checkpoint import load_checkpoint
-
-        ckpt = load_checkpoint(args.checkpoint)
+        ckpt = weights_of(args.checkpoint)
         if args.camera_from is not None:
             from dataclasses import replace
 
@@ -131,10 +129,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "export",
         help="write a self-contained model file (TorchScript, frozen; or ONNX)",
-        description="Export CHECKPOINT (or, with --untrained, random weights) as one model file: "
-        "TorchScript frozen for inference (the default), or ONNX (--format onnx, or -o FILE.onnx).",
+        description="Export CHECKPOINT (a training checkpoint or an unfrozen model file; or, with "
+        "--untrained, random weights) as one model file: TorchScript frozen for inference (the "
+        "default), or ONNX (--format onnx, or -o FILE.onnx).",
     )
-    p.add_argument("checkpoint", nargs="?", type=Path, metavar="CHECKPOINT", help="training checkpoint")
+    p.add_argument(
+        "checkpoint",
+        nargs="?",
+        type=Path,
+        metavar="CHECKPOINT",
+        help="training checkpoint, or an unfrozen .pt model file (such as models/demo.pt) to write in "
+        "another form",
+    )
     p.add_argument("-o", "--output", type=Path, required=True, help="output file (.pt; .onnx for ONNX)")
     p.add_argument(
         "--precision",

@@ -3,14 +3,27 @@
 import json
 
 from neuroloc_ros.cli import main
+from neuroloc_ros.modelfile.build import export_untrained
+from neuroloc_ros.modelfile.contract import ExportOptions
 from neuroloc_ros.training.precision import cpu_has_bf16
 
 SMALL = ["--backbone", "resnet18", "--feat-dim", "32", "--size", "48", "--rounds", "2", "--no-hebbian"]
 
 
-def test_one_json_has_the_peak_every_form_and_its_own_backbone(capsys):
-    assert main(["bench", "model", "--json", *SMALL]) == 0
+def test_one_json_has_the_peak_every_form_and_its_own_backbone(capsys, tmp_path):
+    # The weights of an unfrozen model file (issue 17: `--checkpoint MODEL.pt`), that file timed too.
+    model = export_untrained(
+        tmp_path / "small.pt",
+        backbone="resnet18",
+        feat_dim=32,
+        input_size=48,
+        options=ExportOptions(frozen=False),
+    )
+    weights = ["--checkpoint", str(model), "--model", str(model)]
+    assert main(["bench", "model", "--json", *SMALL, *weights]) == 0
     result = json.loads(capsys.readouterr().out)
+    assert result["weights"] == str(model)
+    assert result["input_size"] == 48
     assert result["sgemm"]["gflops_median"] > 1
     assert result["machine"]["cores"] >= 1
     assert "torch_capability" in result["machine"]
@@ -36,3 +49,12 @@ def test_one_json_has_the_peak_every_form_and_its_own_backbone(capsys):
     assert result["hebbian"] is None
     cost = result["models"]["fp32_frozen_uncertainty"]["median"] / frozen["median"]
     assert abs(result["goals"]["uncertainty_cost"] - cost) < 1e-9
+
+    own = result["shipped"][str(model)]  # auto against the fastest form of the same weights
+    fastest = min(result["models"], key=lambda name: result["models"][name]["median"])
+    assert own["fastest_export"] == fastest
+    assert (
+        abs(own["auto_vs_fastest_export"] - own["median_ms"]["auto"] / result["models"][fastest]["median"])
+        < 1e-9
+    )
+    assert "auto_vs_fastest_export" not in shipped  # models/demo.pt: not the weights timed here

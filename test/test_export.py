@@ -16,6 +16,7 @@ from neuroloc_ros.model import GridSpec, ModelConfig, build_model
 from neuroloc_ros.model.preprocess import preprocess
 from neuroloc_ros.model.rotation import rotation_to_quat
 from neuroloc_ros.modelfile.build import export_checkpoint
+from neuroloc_ros.modelfile.contract import ExportOptions
 from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.modelfile.reader import read_metadata
 
@@ -245,3 +246,31 @@ def test_an_old_format_checkpoint_exports_or_says_in_one_line_why_not(tmp_path: 
     assert len(err.splitlines()) == 1
     assert "predates the well-conditioned Hebbian storage" in err
     assert not (tmp_path / "no.pt").exists()
+
+
+def test_an_unfrozen_model_file_is_written_in_another_form_with_its_weights_and_metadata(
+    trained, tmp_path, capsys
+):
+    """Issue 17: `neuroloc export MODEL.pt` (no checkpoint) gives each form of the same weights."""
+    folder, ckpt, _ = trained
+    source = export_checkpoint(ckpt, folder / "unfrozen_bf16.pt", "bf16", options=ExportOptions(frozen=False))
+    rgb = images(3)
+    reference = Localizer(source, precision="fp32").predict(rgb)  # the bf16 weights widened at load
+    for name in ("fp32.pt", "fp32.onnx"):
+        assert main(["export", str(source), "-o", str(tmp_path / name)]) == 0
+        again = Localizer(tmp_path / name)
+        assert again.precision == "fp32"
+        np.testing.assert_allclose(again.predict(rgb).position, reference.position, atol=1e-4)
+        np.testing.assert_allclose(again.predict(rgb).orientation_wxyz, reference.orientation_wxyz, atol=1e-4)
+        meta = again.metadata
+        for key in ("model_config", "pose_stats", "grid", "normalization", "validation"):
+            assert meta[key] == read_metadata(source)[key], key
+        assert meta["dataset"]["name"] == "synthetic"
+    # A frozen file's weights are graph constants: one line, exit 2, nothing written.
+    frozen = export_checkpoint(ckpt, folder / "frozen.pt", options=ExportOptions(frozen=True))
+    capsys.readouterr()
+    assert main(["export", str(frozen), "-o", str(tmp_path / "again.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "a frozen model file" in err
+    assert not (tmp_path / "again.pt").exists()

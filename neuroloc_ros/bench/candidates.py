@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained
+from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained, weights_of
 from neuroloc_ros.modelfile.contract import ExportOptions
 from neuroloc_ros.modelfile.localizer import Localizer
 
@@ -73,9 +73,7 @@ def exported_models(
     `calibration`: uint8 RGB images for the int8 file; `untrained`: export_untrained's arguments
     (backbone, feat_dim, input_size) when there is no checkpoint.
     """
-    from neuroloc_ros.checkpoint import load_checkpoint
-
-    ckpt = load_checkpoint(checkpoint) if checkpoint else None
+    ckpt = weights_of(checkpoint) if checkpoint else None
     models = {}
     for name, (precision, form) in FORMS.items():
         if name == "bf16" and not bf16:

@@ -219,6 +219,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         predictions = {name: model.predict(frames) for name, model in models.items()}
         stages.update()
     shipped = shipped_models(args.model, args.threads, args.rounds)
+    if args.checkpoint is not None:  # the forms above of a shipped file's own weights: how far it is
+        fastest = min(ms["median"][name] for name in models)
+        for path, row in shipped.items():
+            if Path(path).resolve() == Path(args.checkpoint).resolve():
+                row["auto_vs_fastest_export"] = row["median_ms"]["auto"] / fastest
+                row["fastest_export"] = min(models, key=lambda name: ms["median"][name])
     hebbian = bench_hebbian(args.threads) if args.hebbian else None
     if args.hebbian:
         stages.update()
@@ -350,6 +356,11 @@ def _table(result: dict[str, Any]) -> str:
             f"{path} (stored {shipped['stored']}, {shipped['input_size']} px) through Localizer, median ms: "
             f"{times}; as stored {shipped['as_stored_vs_auto']:.2f}x auto"
         )
+        if "auto_vs_fastest_export" in shipped:
+            lines.append(
+                f"  auto is {shipped['auto_vs_fastest_export']:.2f}x the fastest form `neuroloc export` "
+                f"makes of its weights ({shipped['fastest_export']}; goal <= 1.2x on AVX2-only CPUs)"
+            )
     if result["hebbian"] is None:
         return "\n".join(lines)
     lines += [
@@ -371,7 +382,7 @@ def _cmd(args: argparse.Namespace) -> int:
     from neuroloc_ros.errors import NeuroLocError
 
     if args.checkpoint and not args.checkpoint.is_file():
-        raise NeuroLocError(f"{args.checkpoint}: no such checkpoint file")
+        raise NeuroLocError(f"{args.checkpoint}: no such checkpoint or model file")
     args.model = [bundled("models/demo.pt"), *(args.model or [])]
     for path in args.model:
         if not path.is_file():
@@ -394,7 +405,12 @@ def register(benches: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--feat-dim", type=int, default=2048, help="D of the untrained model (%(default)s)")
     p.add_argument("--rounds", type=int, default=30, help="timed runs per model (default 30)")
-    p.add_argument("--checkpoint", type=Path, help="trained checkpoint to use instead of random weights")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        help="trained checkpoint (or unfrozen model file, such as models/demo.pt) to use instead of random "
+        "weights",
+    )
     p.add_argument(
         "--model",
         type=Path,

@@ -1,9 +1,12 @@
-"""From a network or a training checkpoint to a model file: the module, its metadata, the writer.
+"""From a network, a training checkpoint or an unfrozen model file to a model file.
 
 The saved module is neuroloc_ros.model.exported.ExportedNeuroLoc (uint8 RGB in, metric pose out);
 `write_model` hands it with its metadata to the writer of the format that ExportOptions ask for:
 TorchScript, unfrozen or frozen (neuroloc_ros.modelfile.torchscript), or ONNX, fp32 or int8
-(neuroloc_ros.modelfile.onnx_file). torch is imported where it is used.
+(neuroloc_ros.modelfile.onnx_file). `weights_of` also reads an unfrozen TorchScript model file
+back into the checkpoint it was exported from (its metadata and its network's weights), so a
+shipped model can be written in another form without its training checkpoint. torch is imported
+where it is used.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ __all__ = [
     "export_checkpoint",
     "export_untrained",
     "untrained_grid",
+    "weights_of",
     "write_model",
 ]
 
@@ -162,6 +166,49 @@ def export_checkpoint(
         validation=ckpt.validation,
         uncertainty=ckpt.uncertainty,
         options=options,
+    )
+
+
+def weights_of(path: Path) -> Checkpoint:
+    """The checkpoint at `path`, or the one an unfrozen TorchScript model file was exported from.
+
+    A model file gives its metadata (config, statistics, grid, dataset, camera, validation,
+    uncertainty) and its network's weights in float32 (a bf16 file's are widened, exactly); it has
+    no training state. A frozen file's weights are graph constants: refused in one line, as is
+    anything that is neither.
+    """
+    import torch
+
+    from neuroloc_ros.checkpoint import Checkpoint, PoseStats, is_torchscript, load_checkpoint
+    from neuroloc_ros.modelfile.reader import read_metadata
+    from neuroloc_ros.modelfile.torchscript import load_torchscript
+
+    path = Path(path)
+    if not is_torchscript(path):
+        return load_checkpoint(path)
+    metadata = read_metadata(path)
+    if metadata.get("frozen"):
+        raise NeuroLocError(
+            f"{path}: a frozen model file, whose weights are graph constants: export from its "
+            "checkpoint or from an unfrozen file"
+        )
+    module = load_torchscript(path, metadata, torch.device("cpu"))
+    state = {
+        name: value.float() if value.is_floating_point() else value
+        for name, value in module.net.state_dict().items()
+    }
+    dataset = dict(metadata.get("dataset") or {})
+    if metadata.get("camera") is not None:
+        dataset["camera"] = metadata["camera"]
+    return Checkpoint(
+        model_config=dict(metadata["model_config"]),
+        state_dict=state,
+        pose_stats=PoseStats.from_dict(metadata["pose_stats"]),
+        grid=dict(metadata["grid"]),
+        normalization=dict(metadata["normalization"]),
+        dataset=dataset,
+        validation=metadata.get("validation"),
+        uncertainty=metadata.get("uncertainty"),
     )
 
 
