@@ -200,3 +200,19 @@ def test_export_flags_that_do_not_fit_are_one_line(tmp_path, capsys):
         assert err.startswith(f"neuroloc: error: export: {problem}"), err
         assert len(err.splitlines()) == 1
     assert not list(tmp_path.iterdir())
+
+
+def test_the_onnx_runtime_session_follows_the_thread_count(files, monkeypatch):
+    """Issue 17: an ONNX file is probed at load, and a later count (the node's core for the feature
+    thread) reaches its ONNX Runtime session, not only torch."""
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    said: list[str] = []
+    probed = Localizer(files["onnx"], log=lambda _level, line: said.append(line))
+    if probed.cpu.cores >= 2:
+        assert any("inference threads, the fewest within 10 %" in line for line in said)
+    assert probed.runtime_threads == probed.num_threads
+    before = probed.predict(rgb(48, 64, 3))
+    for threads in (2, 1):  # whatever it was made with, both counts reach the session
+        probed.set_threads(threads)
+        assert probed.runtime_threads == threads
+    assert_same_poses(probed.predict(rgb(48, 64, 3)), before)

@@ -170,21 +170,37 @@ class Localizer:
                 f"num_threads {threads} is above the {self.cpu.cores} cores of this CPU: accepted, but "
                 f"the threads compete for the cores (usually slower than {self.cpu.cores})",
             )
+        self._apply_threads(threads)
+
+    def _apply_threads(self, threads: int) -> None:
+        """`threads` for torch and, for an ONNX file, its ONNX Runtime session."""
         self.num_threads = threads
         torch.set_num_threads(threads)
+        onnx = getattr(self, "_onnx", None)  # not there yet while __init__ applies num_threads
+        if onnx is not None:
+            onnx.set_threads(threads)
+
+    @property
+    def runtime_threads(self) -> int:
+        """The threads the runtime itself is set to: its ONNX Runtime session's, else torch's."""
+        if self.runtime == "onnxruntime":
+            return int(self._onnx.session.get_session_options().intra_op_num_threads)
+        return torch.get_num_threads()
 
     def _choose_threads(self, probe: bool) -> None:
         """The thread count when none is given: probed (neuroloc_ros.modelfile.precision.probe_threads).
 
-        No probe for ONNX files, one core, OMP_NUM_THREADS set in the environment, or `probe` False:
-        torch's count then.
+        No probe on one core, with OMP_NUM_THREADS set in the environment, or `probe` False:
+        torch's count then (an ONNX file's session was made with it).
         """
         pinned = "OMP_NUM_THREADS" in os.environ
-        if not probe or self.runtime != "torchscript" or self.cpu.cores < 2 or pinned:
+        if not probe or self.cpu.cores < 2 or pinned:
             self.num_threads = torch.get_num_threads()
             return
         sample = self._sample()
-        self.num_threads, timings = probe_threads(lambda: self._run(sample), self.cpu.cores)
+        self.num_threads, timings = probe_threads(
+            lambda: self._run(sample), self.cpu.cores, apply=self._apply_threads
+        )
         measured = ", ".join(f"{n}: {ms:.1f} ms" for n, ms in timings.items())
         self._log(
             logging.INFO,

@@ -62,8 +62,10 @@ class OnnxModel:
                 f"{self.path}: ONNX Runtime {ort.__version__} here cannot run on {device} "
                 f"(providers: {', '.join(ort.get_available_providers())})"
             )
+        self._serialized, self._providers = model.SerializeToString(), providers
+        self.num_threads = num_threads
         try:
-            self.session = ort.InferenceSession(model.SerializeToString(), options, providers=providers)
+            self.session = ort.InferenceSession(self._serialized, options, providers=providers)
         except Exception as exc:  # onnxruntime's own exception types; any of them means: cannot run it
             raise NeuroLocError(
                 f"{self.path}: ONNX Runtime {ort.__version__} cannot run this model (opset {opset}, "
@@ -84,6 +86,15 @@ class OnnxModel:
         except RuntimeError as exc:
             raise NeuroLocError(f"{self.path}: not a NeuroLoc model (its test call failed: {exc})") from None
         check_outputs(self.path, outputs, 1)
+
+    def set_threads(self, num_threads: int) -> None:
+        """Run on `num_threads` per operator from now on (a new session: its options are fixed)."""
+        import onnxruntime as ort
+
+        if num_threads != self.num_threads:
+            options = session_options(num_threads)
+            self.session = ort.InferenceSession(self._serialized, options, providers=self._providers)
+            self.num_threads = num_threads
 
     def run(self, batch: np.ndarray) -> dict[str, np.ndarray]:
         """uint8 RGB (B, H, W, 3) -> {output name: array}; RuntimeError with the runtime's reason."""

@@ -11,8 +11,9 @@
 - `as-stored`: the file exactly as written.
 
 Threads: an explicit count is used as given (above the core count with a WARN). Without one, and
-without OMP_NUM_THREADS in the environment, `probe_threads` times the model on 1, 2, 4 ... up to the
-core count and takes the fewest threads within THREAD_MARGIN of the fastest.
+without OMP_NUM_THREADS in the environment, `probe_threads` times the model (TorchScript or ONNX
+Runtime) on 1, 2, 4 ... up to the core count and takes the fewest threads within THREAD_MARGIN of
+the fastest.
 
 Importing this module imports no torch (the CLI adds --precision with `add_precision_argument`).
 """
@@ -160,18 +161,21 @@ def thread_candidates(cores: int) -> list[int]:
     return [*candidates, max(cores, 1)]
 
 
-def probe_threads(run: Callable[[], object], cores: int) -> tuple[int, dict[int, float]]:
+def probe_threads(
+    run: Callable[[], object], cores: int, apply: Callable[[int], None] | None = None
+) -> tuple[int, dict[int, float]]:
     """(the thread count to use, median ms per candidate): the fewest within THREAD_MARGIN of the fastest.
 
-    Leaves torch's thread count at the chosen one.
+    `apply` sets a thread count for `run` (default: torch's); it is left at the chosen one.
     """
     import torch
 
+    apply = apply or torch.set_num_threads
     timings = {}
     for threads in thread_candidates(cores):
-        torch.set_num_threads(threads)
+        apply(threads)
         timings[threads] = median_ms(run)
     fastest = min(timings.values())
     chosen = min(n for n, ms in timings.items() if ms <= fastest * (1.0 + THREAD_MARGIN))
-    torch.set_num_threads(chosen)
+    apply(chosen)
     return chosen, timings
