@@ -581,7 +581,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--compare-in-process",
         action="store_true",
-        help="afterwards, time the served frames through the same model and map in this process",
+        help="afterwards, time the served frames through the same model and map in this process (with "
+        "the node this command starts; not with --no-start)",
     )
     parser.add_argument("--out", type=Path, default=Path("out/replay"), help="report folder (%(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
