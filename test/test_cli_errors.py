@@ -54,6 +54,16 @@ def bad(tmp_path_factory: pytest.TempPathFactory, damaged_models: dict[str, Path
     files["marker"] = folder / "unpickled"
     files["runs_code"] = folder / "runs_code.pt"
     torch.save({"x": RunsCode(files["marker"])}, files["runs_code"])
+    from neuroloc_ros.modelfile.build import export_untrained
+    from neuroloc_ros.modelfile.contract import ExportOptions
+
+    files["frozen"] = export_untrained(
+        folder / "frozen.pt",
+        backbone="resnet18",
+        feat_dim=64,
+        input_size=64,
+        options=ExportOptions(frozen=True),
+    )
     files["linear_weights"] = folder / "linear_weights.pth"
     torch.save(torch.nn.Linear(2, 2).state_dict(), files["linear_weights"])
     metadata = read_metadata(tiny_model)
@@ -106,9 +116,9 @@ CASES = {
         "export {runs_code} -o {out}/x.pt",
         "{runs_code}: not a readable checkpoint (it holds a pickled ",
     ),
-    "export_torchscript": (
-        "export {tiny} -o {out}/x.pt",
-        "{tiny}: not a readable checkpoint (it is an exported TorchScript model)",
+    "export_frozen_torchscript": (  # an unfrozen model file exports (issue 17), a frozen one cannot
+        "export {frozen} -o {out}/x.pt",
+        "{frozen}: a frozen model file, whose weights are graph constants",
     ),
     "export_to_a_folder": (
         "export --untrained --backbone resnet18 --feat-dim 64 --input-size 32 -o {folder}",
