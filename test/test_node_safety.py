@@ -165,20 +165,28 @@ def keep_sending(probe: Probe, images: list[np.ndarray], stop: threading.Event) 
         k += 1
 
 
-@pytest.fixture
-def amcl(probe: Probe) -> Iterator[list[PoseWithCovarianceStamped]]:
-    """An independent node in the test process that listens on /initialpose as amcl does."""
+@pytest.fixture(scope="module")
+def amcl_listener(probe: Probe) -> list[PoseWithCovarianceStamped]:
+    """An independent node in the test process that listens on /initialpose as amcl does.
+
+    It lives as long as the probe (its context's shutdown ends it): destroying a node while the
+    probe's executor spins it in another thread can end that thread in rclpy, after which every
+    later call of the probe times out.
+    """
     node = rclpy.create_node("amcl", context=probe.context)
     received: list[PoseWithCovarianceStamped] = []
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(PoseWithCovarianceStamped, "/initialpose", received.append, qos)
     probe.executor.add_node(node)
     wait_until(lambda: probe.node.count_publishers("/initialpose") > 0, what="the /initialpose publisher")
-    try:
-        yield received
-    finally:
-        probe.executor.remove_node(node)
-        node.destroy_node()
+    return received
+
+
+@pytest.fixture
+def amcl(amcl_listener: list[PoseWithCovarianceStamped]) -> list[PoseWithCovarianceStamped]:
+    """What amcl received during this test."""
+    amcl_listener.clear()
+    return amcl_listener
 
 
 def relocalize_while_sending(probe: Probe, images: list[np.ndarray]) -> object:
