@@ -220,11 +220,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         stages.update()
     shipped = shipped_models(args.model, args.threads, args.rounds)
     if args.checkpoint is not None:  # the forms above of a shipped file's own weights: how far it is
-        fastest = min(ms["median"][name] for name in models)
+        fastest = min(models, key=lambda name: ms["median"][name])
         for path, row in shipped.items():
             if Path(path).resolve() == Path(args.checkpoint).resolve():
-                row["auto_vs_fastest_export"] = row["median_ms"]["auto"] / fastest
-                row["fastest_export"] = min(models, key=lambda name: ms["median"][name])
+                row["auto_vs_fastest_export"] = row["median_ms"]["auto"] / ms["median"][fastest]
+                row["fastest_export"] = fastest
     hebbian = bench_hebbian(args.threads) if args.hebbian else None
     if args.hebbian:
         stages.update()

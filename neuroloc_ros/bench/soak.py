@@ -1,8 +1,9 @@
 """`neuroloc bench soak`: neuroloc_node served for N minutes at its sustained rate, with faults.
 
-The node runs as its own process (gating and site map off, since the frames alternate between scenes). After a
-warm-up, a short flood measures its sustained rate (poses per second with a frame always waiting,
-as `bench node` does); the soak then plays frames at SOAK_FACTOR x that rate for N minutes:
+The node runs as its own process (gating and site map off, since the frames alternate between
+scenes). After a warm-up, a short flood measures its sustained rate (poses per second with a frame
+always waiting, as `bench node` does); the soak then plays frames at SOAK_FACTOR x that rate for N
+minutes:
 - mostly good rgb8 frames (--size, default 320 x 240), the bench image and crops of it, in turn;
 - every BAD_EVERY-th frame a raw Image the node must reject (short data, a step shorter than a
   row, an unsupported encoding, a 1 x 16000 image, a 65500 x 65500 header without data);

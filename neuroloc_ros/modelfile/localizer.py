@@ -12,7 +12,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -32,6 +32,9 @@ from neuroloc_ros.modelfile.precision import (
 )
 from neuroloc_ros.modelfile.reader import ModelFile, model_meta
 from neuroloc_ros.modelfile.torchscript import load_torchscript
+
+if TYPE_CHECKING:
+    from neuroloc_ros.modelfile.onnx_runtime import OnnxModel
 
 LOG = logging.getLogger(__name__)
 LoadLog = Callable[[int, str], None]
@@ -108,6 +111,7 @@ class Localizer:
             self.path, requested, self.stored_precision, castable=castable, cpu=self.cpu
         )
         self.num_threads: int | None = None
+        self._onnx: OnnxModel | None = None  # made below with num_threads, which set_threads applies
         if num_threads is not None:
             self.set_threads(num_threads)
         self.module: torch.jit.ScriptModule | None = None
@@ -176,14 +180,13 @@ class Localizer:
         """`threads` for torch and, for an ONNX file, its ONNX Runtime session."""
         self.num_threads = threads
         torch.set_num_threads(threads)
-        onnx = getattr(self, "_onnx", None)  # not there yet while __init__ applies num_threads
-        if onnx is not None:
-            onnx.set_threads(threads)
+        if self._onnx is not None:
+            self._onnx.set_threads(threads)
 
     @property
     def runtime_threads(self) -> int:
         """The threads the runtime itself is set to: its ONNX Runtime session's, else torch's."""
-        if self.runtime == "onnxruntime":
+        if self._onnx is not None:
             return int(self._onnx.session.get_session_options().intra_op_num_threads)
         return torch.get_num_threads()
 
