@@ -49,34 +49,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class _StdoutHandler(logging.StreamHandler):  # type: ignore[type-arg]
-    """Writes to whatever sys.stdout is when a record is emitted (pytest replaces it per test)."""
+class _ConsoleHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to sys.stdout, or sys.stderr for `--json` commands, as they are at each record.
+
+    pytest replaces both per test; with `--json` the JSON is all a command's stdout holds.
+    """
 
     def __init__(self) -> None:
         super().__init__()
         self.setFormatter(logging.Formatter("%(message)s"))
+        self.to_stderr = False
 
     @property  # type: ignore[override]
     def stream(self) -> Any:
-        return sys.stdout
+        return sys.stderr if self.to_stderr else sys.stdout
 
     @stream.setter
     def stream(self, _value: Any) -> None:
         pass
 
 
-def configure_logging() -> None:
-    """Library code logs to the `neuroloc_ros` logger; the CLI shows its INFO lines on stdout."""
+def configure_logging(json_output: bool = False) -> None:
+    """Library code logs to the `neuroloc_ros` logger; the CLI shows its INFO lines on stdout.
+
+    On stderr instead when the command prints JSON (`json_output`).
+    """
     logger = logging.getLogger("neuroloc_ros")
     logger.setLevel(logging.INFO)
-    if not any(isinstance(h, _StdoutHandler) for h in logger.handlers):
-        logger.addHandler(_StdoutHandler())
+    handler = next((h for h in logger.handlers if isinstance(h, _ConsoleHandler)), None)
+    if handler is None:
+        handler = _ConsoleHandler()
+        logger.addHandler(handler)
+    handler.to_stderr = json_output
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run one subcommand; user errors end in one line on stderr and exit code 2."""
     configure_logging()
     args = build_parser().parse_args(argv)
+    configure_logging(json_output=bool(getattr(args, "json", False)))
     try:
         return int(args.func(args) or 0)
     except NeuroLocError as exc:

@@ -48,3 +48,21 @@ def test_torchscript_runs_outside_the_profiling_executor_on_the_cpu(tiny_model):
     loc.predict(np.zeros((64, 64, 3), np.uint8))
     assert seen == [False]
     assert torch._C._get_graph_executor_optimize()  # restored for everything else in the process
+
+
+def test_with_json_stdout_is_the_json_and_what_loading_said_goes_to_stderr(tiny_model, capsys, monkeypatch):
+    import json
+
+    from neuroloc_ros.cli import main
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # the thread probe runs and says so
+    args = ["bench", "bag", "--frames", "2", "--rounds", "1", "--batch-size", "2", "--model", str(tiny_model)]
+    assert main([*args, "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["frames"] == 2
+    assert "inference threads" in err
+    assert "gating: kept" in err
+    assert main(args) == 0  # without --json the same lines are part of the report on stdout
+    out, _ = capsys.readouterr()
+    assert "inference threads" in out
+    assert "ratio bag-eval / bare" in out

@@ -78,7 +78,7 @@ def test_a_bf16_file_runs_in_fp32_without_native_bf16(monkeypatch, lines) -> Non
     assert (fp32.stored_precision, fp32.precision) == ("bf16", "fp32")
     assert fp32.module is not None
     assert fp32.module.code_with_constants[1].const_mapping  # frozen after the cast: weights are constants
-    info = [line for level, line in lines if level == logging.INFO]
+    info = [line for level, line in lines if level == logging.INFO and "fused oneDNN" not in line]
     assert len(info) == 1
     assert "stored in bf16, runs in fp32" in info[0]
     assert "no native bf16" in info[0]

@@ -25,7 +25,7 @@ import numpy as np
 from neuroloc_ros import bags
 from neuroloc_ros.bench.machine import bench_json
 
-GOAL_RATIO = 0.9
+GOAL_RATIO = 0.95
 
 
 def generated_bag(path: Path, frames: int) -> Path:

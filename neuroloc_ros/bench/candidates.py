@@ -17,6 +17,7 @@ backbones on the normalised tensor.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -86,8 +87,13 @@ def exported_models(
             export_checkpoint(timed, out, precision, options=options)
         else:
             export_untrained(out, precision=precision, options=options, uncertainty=uncertainty, **untrained)
-        models[name] = Localizer(out, num_threads=threads)
+        models[name] = Localizer(out, num_threads=threads, log=_to_stderr)
     return models
+
+
+def _to_stderr(_level: int, line: str) -> None:
+    """What a Localizer says at load goes to stderr: stdout holds the table or the JSON."""
+    print(line, file=sys.stderr)
 
 
 def _frozen(module: torch.nn.Module) -> torch.jit.ScriptModule:

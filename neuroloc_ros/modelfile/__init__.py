@@ -2,9 +2,10 @@
 
 - `contract.py` (floor 0): format names, the metadata file, precisions, ONNX inputs and outputs,
   ExportOptions, the hashes (file, tensors, state dict, ONNX initializers) and atomic writes.
-- `torchscript.py`, `int8.py`, `onnx_runtime.py`, `reader.py` (floor 1): the TorchScript file
-  (written unfrozen or frozen, loaded and checked); int8 quantization of the ONNX network; the
-  ONNX Runtime session; reading a file's metadata without its model (`ModelFile`, `read_metadata`).
+- `torchscript.py`, `int8.py`, `onnx_runtime.py`, `reader.py`, `onednn.py` (floor 1): the
+  TorchScript file (written unfrozen or frozen, loaded and checked); int8 quantization of the ONNX
+  network; the ONNX Runtime session; reading a file's metadata without its model (`ModelFile`,
+  `read_metadata`); a frozen module's single-frame form with fused oneDNN convolutions.
 - `onnx_file.py`, `localizer.py` (floor 2): the ONNX writer (preprocessing nodes, named outputs,
   metadata_props); `Localizer`, which runs either file on RGB arrays (`Prediction`).
 - `build.py` (floor 3): from a network or a training checkpoint to a file (`export_checkpoint`,

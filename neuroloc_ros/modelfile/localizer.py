@@ -2,7 +2,9 @@
 
 `Localizer` reads the file (neuroloc_ros.modelfile.reader) and loads it in the runtime its suffix
 chooses: TorchScript (neuroloc_ros.modelfile.torchscript) or ONNX Runtime
-(neuroloc_ros.modelfile.onnx_runtime).
+(neuroloc_ros.modelfile.onnx_runtime). A frozen float32 module on the CPU also gets a form for
+single frames with fused oneDNN convolutions (neuroloc_ros.modelfile.onednn), kept where it
+measures faster at load.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import torch
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.modelfile.contract import ONLINE_MEMORY_METHOD, file_sha256, is_onnx_path
 from neuroloc_ros.modelfile.cpu import cpu_info
+from neuroloc_ros.modelfile.onednn import fuse_convolutions
 from neuroloc_ros.modelfile.precision import (
     AS_STORED,
     AUTO,
@@ -37,10 +40,13 @@ if TYPE_CHECKING:
     from neuroloc_ros.modelfile.onnx_runtime import OnnxModel
 
 LOG = logging.getLogger(__name__)
+FUSED_MARGIN = 0.05
+"""The fused single-frame form serves only when it is at least 5 % faster than the module at load."""
 LoadLog = Callable[[int, str], None]
 """Where Localizer says what it chose at load: (logging level, one line)."""
 
 __all__ = [
+    "FUSED_MARGIN",
     "LoadLog",
     "Localizer",
     "NonFiniteOutputError",
@@ -115,6 +121,7 @@ class Localizer:
         if num_threads is not None:
             self.set_threads(num_threads)
         self.module: torch.jit.ScriptModule | None = None
+        self._single: torch.jit.ScriptModule | None = None  # single frames, where faster (_fuse_single)
         if is_onnx_path(self.path):
             from neuroloc_ros.modelfile.onnx_runtime import OnnxModel
 
@@ -139,6 +146,9 @@ class Localizer:
                     "weights cast at load, module frozen",
                 )
             self._run = self._run_torchscript
+            frozen = bool(self.metadata.get("frozen")) or self.precision != self.stored_precision
+            if probe and on_cpu and frozen and self.precision == "fp32":
+                self._fuse_single()
         if problem:
             self._log(logging.WARNING, problem)
         elif on_cpu and self.precision == "bf16" and not self.cpu.native_bf16:
@@ -163,6 +173,38 @@ class Localizer:
             f"{slow:.1f} ms per {size}x{size} frame measured at load, {fast:.1f} ms in fp32 "
             f"({slow / fast:.1f}x slower; precision auto runs it in fp32)"
         )
+
+    def _fuse_single(self) -> None:
+        """Serve single frames with fused, prepacked oneDNN convolutions (modelfile.onednn) if faster.
+
+        Kept only when its outputs match the module's on a test image and it is FUSED_MARGIN faster
+        at load; says which in one INFO line.
+        """
+        assert self.module is not None
+        fused = fuse_convolutions(self.module, self.input_size)
+        if fused is None:
+            return
+        sample = np.random.default_rng(0).integers(0, 256, (1, self.input_size, self.input_size, 3), np.uint8)
+        expected, got = self._forward(self.module, sample), self._forward(fused, sample)
+        if not _same_outputs(expected, got):
+            line = f"{self.path.name}: fused oneDNN convolutions differ from the module's outputs, unused"
+            self._log(logging.INFO, line)
+            return
+        plain = median_ms(lambda: self._forward(self.module, sample))
+        fast = median_ms(lambda: self._forward(fused, sample))
+        use = fast <= plain * (1.0 - FUSED_MARGIN)
+        verb = "run" if use else "do not run"
+        self._log(
+            logging.INFO,
+            f"{self.path.name}: single frames {verb} with fused oneDNN convolutions "
+            f"({fast:.1f} ms against {plain:.1f} ms per frame at load)",
+        )
+        self._single = fused if use else None
+
+    @property
+    def fused_single_frames(self) -> bool:
+        """Whether single frames run through the fused oneDNN form (neuroloc_ros.modelfile.onednn)."""
+        return self._single is not None
 
     def set_threads(self, threads: int) -> None:
         """Run inference on `threads` CPU threads (above the core count: accepted, with a WARN)."""
@@ -227,7 +269,8 @@ class Localizer:
         """Keep writing the Hebbian storage at inference (a no-op for variants without one).
 
         Refused (NeuroLocError, with the reason) on a file whose storage is fixed: a frozen export
-        without `--online-memory`, or an ONNX file. Turning it off always works.
+        without `--online-memory`, or an ONNX file. Turning it off always works. Turning it on ends
+        the fused single-frame form (its storage is a copy that would not learn).
         """
         if not self.writable_storage:
             if enabled:
@@ -244,20 +287,23 @@ class Localizer:
                 )
             return
         assert self.module is not None
+        if enabled:
+            self._single = None
         try:
             getattr(self.module, ONLINE_MEMORY_METHOD)(enabled)
         except Exception as exc:  # a module of another maker: its method may fail in any way
             raise NeuroLocError(f"{self.path}: set_online_memory failed ({first_line(exc)})") from None
 
     def _run_torchscript(self, batch: np.ndarray) -> dict[str, np.ndarray]:
-        """Run the module; on the CPU without TorchScript's profiling executor.
+        """Run the module (single frames: its fused form, where kept); on the CPU without profiling.
 
-        It has no fuser to apply on the CPU, and its first two calls per input shape (profiling,
-        then specialising) cost up to a second, again for every new image size; the steady state
-        is the same (measured in README "Measured numbers").
+        TorchScript's profiling executor has no fuser to apply on the CPU, and its first two calls
+        per input shape (profiling, then specialising) cost up to a second, again for every new
+        image size; the steady state is the same (measured in README "Measured numbers").
         """
         assert self.module is not None
-        return self._forward(self.module, batch)
+        module = self._single if self._single is not None and batch.shape[0] == 1 else self.module
+        return self._forward(module, batch)
 
     def _forward(self, module: torch.jit.ScriptModule, batch: np.ndarray) -> dict[str, np.ndarray]:
         """`module` on `batch` on this Localizer's device and thread count."""
@@ -301,6 +347,16 @@ class Localizer:
             what = "zero-norm quaternion" if finite and _zero_norm(prediction)[bad[0]] else "non-finite pose"
             raise NonFiniteOutputError(f"{self.path.name}: {what} for image {bad[0]} of the batch", bad)
         return prediction
+
+
+def _same_outputs(expected: dict[str, np.ndarray], got: dict[str, np.ndarray]) -> bool:
+    """The same named outputs, equal to float32 rounding (1e-4 relative and absolute), indices exact."""
+    if expected.keys() != got.keys():
+        return False
+    return all(
+        expected[k].shape == got[k].shape and np.allclose(expected[k], got[k], rtol=1e-4, atol=1e-4)
+        for k in expected
+    )
 
 
 def uncertainty_columns(pred: Prediction) -> dict[str, np.ndarray]:
