@@ -83,3 +83,20 @@ def test_not_for_files_only_checked_bf16_or_a_learning_storage(frozen: Path, tmp
 def test_a_graph_without_convolutions_is_left_alone() -> None:
     linear = torch.jit.freeze(torch.jit.script(torch.nn.Sequential(torch.nn.Linear(4, 2)).eval()))
     assert fuse_convolutions(linear, 64) is None
+
+
+def test_a_failing_fusion_leaves_the_model_serving(frozen: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from neuroloc_ros.modelfile import localizer as localizer_module
+
+    def broken(module: torch.jit.ScriptModule, size: int) -> None:
+        raise RuntimeError("unknown builtin op: mkldnn::_convolution_pointwise\nmore")
+
+    monkeypatch.setattr(localizer_module, "fuse_convolutions", broken)
+    lines: list[tuple[int, str]] = []
+    localizer = Localizer(frozen, num_threads=1, log=lambda level, line: lines.append((level, line)))
+    assert not localizer.fused_single_frames
+    assert (
+        logging.INFO,
+        "frozen.pt: no fused oneDNN convolutions (unknown builtin op: mkldnn::_convolution_pointwise)",
+    ) in lines
+    assert np.isfinite(localizer.predict(images(1)[0]).position).all()

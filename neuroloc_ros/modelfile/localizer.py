@@ -181,11 +181,15 @@ class Localizer:
         at load; says which in one INFO line.
         """
         assert self.module is not None
-        fused = fuse_convolutions(self.module, self.input_size)
-        if fused is None:
-            return
         sample = np.random.default_rng(0).integers(0, 256, (1, self.input_size, self.input_size, 3), np.uint8)
-        expected, got = self._forward(self.module, sample), self._forward(fused, sample)
+        try:
+            fused = fuse_convolutions(self.module, self.input_size)
+            if fused is None:
+                return
+            expected, got = self._forward(self.module, sample), self._forward(fused, sample)
+        except Exception as exc:  # PyTorch's internal operators: any failure means serving without them
+            self._log(logging.INFO, f"{self.path.name}: no fused oneDNN convolutions ({first_line(exc)})")
+            return
         if not _same_outputs(expected, got):
             line = f"{self.path.name}: fused oneDNN convolutions differ from the module's outputs, unused"
             self._log(logging.INFO, line)

@@ -166,13 +166,19 @@ def _input_shapes(graph: Any, size: int) -> list[tuple[Any, list[int]]] | None:
 
 def _window(size: tuple[int, int], kernel: Any, window: tuple[Any, Any, Any], ceil: bool) -> tuple[int, int]:
     """The output (H, W) of a convolution or pooling `kernel` with (stride, padding, dilation) over `size`."""
-    stride, padding, dilation = window
+    kernel, stride, padding, dilation = (_pair(v) for v in (kernel, *window))
     out = []
     for i in range(2):
         span = size[i] + 2 * padding[i] - dilation[i] * (kernel[i] - 1) - 1
         steps = -(-span // stride[i]) if ceil else span // stride[i]
         out.append(steps + 1)
     return out[0], out[1]
+
+
+def _pair(value: Any) -> list[int]:
+    """An int or a one- or two-element list as [height, width]."""
+    items = [value] if isinstance(value, int) else list(value)
+    return items * 2 if len(items) == 1 else items
 
 
 def _prepack(graph: Any, node: Any, shape: list[int]) -> None:
