@@ -17,10 +17,11 @@ no copy, and `Localizer` also checks the copy's outputs against the module's at 
 
 from __future__ import annotations
 
-import io
 from typing import Any
 
 import torch
+
+from neuroloc_ros.modelfile.torchscript import round_trip
 
 __all__ = ["FUSED_OPERATOR", "fuse_convolutions"]
 
@@ -76,7 +77,7 @@ def fuse_convolutions(module: torch.jit.ScriptModule, input_size: int) -> torch.
     """
     if not torch.backends.mkldnn.is_available() or not hasattr(torch.ops.mkldnn, "_convolution_pointwise"):
         return None
-    copy = _round_trip(module)
+    copy = round_trip(module)  # its own graph to rewrite
     graph = copy.graph
     if not graph.findAllNodes("aten::conv2d"):
         return None
@@ -102,14 +103,6 @@ def _residual_adds_plain(graph: Any) -> bool:
         for node in graph.findAllNodes("aten::add")
         if next(iter(node.inputs())).node().kind() == "aten::conv2d"
     )
-
-
-def _round_trip(module: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
-    """An independent copy (its own graph to rewrite): saved and loaded in memory."""
-    buffer = io.BytesIO()
-    torch.jit.save(module, buffer)
-    buffer.seek(0)
-    return torch.jit.load(buffer)
 
 
 def _constant(value: Any) -> Any:

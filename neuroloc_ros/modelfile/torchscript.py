@@ -37,7 +37,13 @@ from neuroloc_ros.modelfile.contract import (
 if TYPE_CHECKING:
     from neuroloc_ros.model.exported import ExportedNeuroLoc
 
-__all__ = ["freeze_for_inference", "frozen_weights_sha256", "load_torchscript", "write_torchscript"]
+__all__ = [
+    "freeze_for_inference",
+    "frozen_weights_sha256",
+    "load_torchscript",
+    "round_trip",
+    "write_torchscript",
+]
 
 
 def write_torchscript(
@@ -67,14 +73,15 @@ def freeze_for_inference(module: ExportedNeuroLoc, *, online_memory: bool) -> to
         module.channels_last = True
     # A freshly scripted module keeps its @torch.jit.export methods through freezing, a loaded one
     # only the preserved ones: load it first, so that without online_memory the method is gone.
-    scripted = _round_trip(torch.jit.script(module.eval()))
+    scripted = round_trip(torch.jit.script(module.eval()))
     preserved = [ONLINE_MEMORY_METHOD] if online_memory else []
     # The module freeze returns shows no state dict in Python; after a round trip it is the module
     # every loader of the file sees, so its hash is the one they compute.
-    return _round_trip(torch.jit.freeze(scripted, preserved_attrs=preserved))
+    return round_trip(torch.jit.freeze(scripted, preserved_attrs=preserved))
 
 
-def _round_trip(module: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
+def round_trip(module: torch.jit.ScriptModule) -> torch.jit.ScriptModule:
+    """An independent copy of `module`, saved and loaded in memory (what every loader of a file sees)."""
     buffer = io.BytesIO()
     torch.jit.save(module, buffer)
     buffer.seek(0)
