@@ -84,7 +84,8 @@ class BareModel:
     def __init__(self, model: Path, rgb: np.ndarray, threads: int) -> None:
         from neuroloc_ros.modelfile.localizer import Localizer
 
-        self.localizer, self.rgb, self.threads, self.times = Localizer(model), rgb, threads, []
+        # The node's thread count (Localizer's probe would pick its own, and `predict` keeps to it).
+        self.localizer, self.rgb, self.times = Localizer(model, num_threads=threads), rgb, []
         self._run(WARM_UP_RUNS, "bare model warm-up", keep=False)
 
     def sample(self, runs: int) -> None:
@@ -92,11 +93,8 @@ class BareModel:
         self._run(runs, "bare model", keep=True)
 
     def _run(self, runs: int, label: str, keep: bool) -> None:
-        # In a worker thread with its own torch thread count, exactly as the node runs inference.
+        # In a worker thread (predict sets its torch thread count there), as the node runs inference.
         def work() -> None:
-            import torch
-
-            torch.set_num_threads(self.threads)
             for _ in tqdm(range(runs), desc=label, file=sys.stderr, leave=False):
                 start = time.perf_counter()
                 self.localizer.predict(self.rgb)
