@@ -391,9 +391,9 @@ class NeuroLocNode(LifecycleNode):
                 located = model.refined.locate(rgb, self._camera.live, model_rgb)
                 self.stats.refinement(located.refinement.status, located.refinement.reason)
                 prediction, unrefined = located.published, located.neuroloc
-        if unrefined is not None:
-            self._publish_unrefined(msg.header.stamp, unrefined, model)
         self._publish(msg.header.stamp, prediction, model, started)
+        if unrefined is not None:  # after the robot's outputs: it is there for comparison only
+            self._publish_unrefined(msg.header.stamp, unrefined, model)
 
     # --- output -------------------------------------------------------------------------------
 
