@@ -55,17 +55,14 @@ def _timed(run: Any, images: list[np.ndarray], label: str) -> list[float]:
 
 def refine_timings(model: Path, site_map: Path, images: list[np.ndarray], threads: int) -> dict[str, Any]:
     """Every figure of the module docstring, median of ROUNDS rounds."""
-    import torch
-
     from neuroloc_ros.modelfile.localizer import Localizer
     from neuroloc_ros.modelfile.site_map import read_site_map
     from neuroloc_ros.sitemap.pipeline import RefinedLocalizer
 
-    torch.set_num_threads(threads)
     started = time.perf_counter()
     read_site_map(site_map)
     load_s = time.perf_counter() - started
-    localizer = Localizer(model)
+    localizer = Localizer(model, num_threads=threads)  # its own probe would pick another count
     refined = RefinedLocalizer(localizer, site_map)
     try:
         refined.locate(images[0])  # warm-up: the first call pays one-time costs
@@ -108,6 +105,7 @@ def refine_timings(model: Path, site_map: Path, images: list[np.ndarray], thread
         "images": len(images),
         "image_size": list(images[0].shape[1::-1]),
         "threads": threads,
+        "runtime_threads": localizer.runtime_threads,
         "model_ms": median["model"],
         "features_ms": median["features"],
         "feature": site.feature,
