@@ -85,7 +85,6 @@ def configure_logging(json_output: bool = False) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run one subcommand; user errors end in one line on stderr and exit code 2."""
-    configure_logging()
     args = build_parser().parse_args(argv)
     configure_logging(json_output=bool(getattr(args, "json", False)))
     try:

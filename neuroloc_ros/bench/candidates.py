@@ -17,6 +17,7 @@ backbones on the normalised tensor.
 
 from __future__ import annotations
 
+import logging
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -91,9 +92,9 @@ def exported_models(
     return models
 
 
-def _to_stderr(_level: int, line: str) -> None:
-    """What a Localizer says at load goes to stderr: stdout holds the table or the JSON."""
-    print(line, file=sys.stderr)
+def _to_stderr(level: int, line: str) -> None:
+    """What a Localizer says at load goes to stderr (stdout holds the table or the JSON); WARN marked."""
+    print(f"WARN: {line}" if level >= logging.WARNING else line, file=sys.stderr)
 
 
 def _frozen(module: torch.nn.Module) -> torch.jit.ScriptModule:

@@ -248,6 +248,8 @@ def plot(path: Path, latencies: np.ndarray, result: dict[str, Any]) -> None:
 
 
 def _cmd(args: argparse.Namespace) -> int:
+    if args.threads < 1:  # the node's 0 (probe at load) would leave the bare model no count to match
+        raise NeuroLocError(f"bench node: --threads must be at least 1, got {args.threads}")
     rgb = bench_image() if args.map is None else first_bag_image(args.bag or bundled("bags/demo"))
     domain = args.domain_id if args.domain_id is not None else 150 + os.getpid() % 80
     with tempfile.TemporaryDirectory(prefix="neuroloc_bench_node_") as tmp:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import logging
 import os
+import statistics
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,7 @@ from neuroloc_ros.modelfile.onednn import fuse_convolutions
 from neuroloc_ros.modelfile.precision import (
     AS_STORED,
     AUTO,
+    PROBE_RUNS,
     cast_torchscript,
     check_precision,
     median_ms,
@@ -148,13 +151,15 @@ class Localizer:
             self._run = self._run_torchscript
             frozen = bool(self.metadata.get("frozen")) or self.precision != self.stored_precision
             if probe and on_cpu and frozen and self.precision == "fp32":
-                self._fuse_single()
+                self._single = self._fused_single()
         if problem:
             self._log(logging.WARNING, problem)
         elif on_cpu and self.precision == "bf16" and not self.cpu.native_bf16:
             self._log(logging.WARNING, self._bf16_cost(castable))
         if num_threads is None:
-            self._choose_threads(probe and on_cpu)
+            self._choose_threads(probe and on_cpu)  # single frames: the fused form, where there is one
+        if self._single is not None:
+            self._keep_single_if_faster()
 
     def _sample(self) -> np.ndarray:
         """A black frame of the model's input size, for the load-time probes."""
@@ -174,36 +179,65 @@ class Localizer:
             f"({slow / fast:.1f}x slower; precision auto runs it in fp32)"
         )
 
-    def _fuse_single(self) -> None:
-        """Serve single frames with fused, prepacked oneDNN convolutions (modelfile.onednn) if faster.
+    def _fused_single(self) -> torch.jit.ScriptModule | None:
+        """The module's fused oneDNN form for single frames (modelfile.onednn), if it computes the same.
 
-        Kept only when its outputs match the module's on a test image and it is FUSED_MARGIN faster
-        at load; says which in one INFO line.
+        None, with one INFO line saying why, when the graph is not one it can follow, PyTorch's
+        internal operators fail, or its outputs differ from the module's on a test image.
         """
         assert self.module is not None
-        sample = np.random.default_rng(0).integers(0, 256, (1, self.input_size, self.input_size, 3), np.uint8)
+        sample = self._test_image()
+        try:
+            expected = self._forward(self.module, sample)
+        except RuntimeError as exc:
+            raise NeuroLocError(f"{self.path}: the model fails on a test image ({first_line(exc)})") from None
         try:
             fused = fuse_convolutions(self.module, self.input_size)
-            if fused is None:
-                return
-            expected, got = self._forward(self.module, sample), self._forward(fused, sample)
+            got = None if fused is None else self._forward(fused, sample)
         except Exception as exc:  # PyTorch's internal operators: any failure means serving without them
             self._log(logging.INFO, f"{self.path.name}: no fused oneDNN convolutions ({first_line(exc)})")
-            return
+            return None
+        if fused is None or got is None:
+            why = "its graph is not one whose convolutions it can follow"
+            self._log(logging.INFO, f"{self.path.name}: no fused oneDNN convolutions ({why})")
+            return None
         if not _same_outputs(expected, got):
             line = f"{self.path.name}: fused oneDNN convolutions differ from the module's outputs, unused"
             self._log(logging.INFO, line)
-            return
-        plain = median_ms(lambda: self._forward(self.module, sample))
-        fast = median_ms(lambda: self._forward(fused, sample))
-        use = fast <= plain * (1.0 - FUSED_MARGIN)
+            return None
+        return fused
+
+    def _keep_single_if_faster(self) -> None:
+        """Keep the fused form only if FUSED_MARGIN faster at the thread count now set; one INFO line.
+
+        The two are timed in alternation (PROBE_RUNS each, after a warm-up), so that a change in the
+        machine's load favours neither.
+        """
+        assert self.module is not None
+        assert self._single is not None
+        sample, plain, fused = self._test_image(), [], []
+        forms = ((self.module, plain), (self._single, fused))
+        for module, _ in forms:  # warm-up
+            self._forward(module, sample)
+        for _ in range(PROBE_RUNS):
+            for module, times in forms:
+                start = time.perf_counter()
+                self._forward(module, sample)
+                times.append(1e3 * (time.perf_counter() - start))
+        plain_ms, fused_ms = statistics.median(plain), statistics.median(fused)
+        use = fused_ms <= plain_ms * (1.0 - FUSED_MARGIN)
         verb = "run" if use else "do not run"
         self._log(
             logging.INFO,
             f"{self.path.name}: single frames {verb} with fused oneDNN convolutions "
-            f"({fast:.1f} ms against {plain:.1f} ms per frame at load)",
+            f"({fused_ms:.1f} ms against {plain_ms:.1f} ms per frame at {torch.get_num_threads()} threads)",
         )
-        self._single = fused if use else None
+        if not use:
+            self._single = None
+
+    def _test_image(self) -> np.ndarray:
+        """A textured frame of the model's input size (fixed seed), for the fused form's checks."""
+        return np.random.default_rng(0).integers(0, 256, (1, self.input_size, self.input_size, 3), np.uint8)
 
     @property
     def fused_single_frames(self) -> bool:
@@ -274,7 +308,8 @@ class Localizer:
 
         Refused (NeuroLocError, with the reason) on a file whose storage is fixed: a frozen export
         without `--online-memory`, or an ONNX file. Turning it off always works. Turning it on ends
-        the fused single-frame form (its storage is a copy that would not learn).
+        the fused single-frame form for good (its storage is a copy that would not learn; it does
+        not come back when the storage stops learning, until the file is loaded again).
         """
         if not self.writable_storage:
             if enabled:
@@ -306,7 +341,8 @@ class Localizer:
         image size; the steady state is the same (measured in README "Measured numbers").
         """
         assert self.module is not None
-        module = self._single if self._single is not None and batch.shape[0] == 1 else self.module
+        single = self._single  # read once: set_online_memory may drop it from another thread
+        module = single if single is not None and batch.shape[0] == 1 else self.module
         return self._forward(module, batch)
 
     def _forward(self, module: torch.jit.ScriptModule, batch: np.ndarray) -> dict[str, np.ndarray]:

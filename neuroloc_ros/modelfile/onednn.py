@@ -73,7 +73,9 @@ def fuse_convolutions(module: torch.jit.ScriptModule, input_size: int) -> torch.
     """A copy of frozen `module` with fused, prepacked convolutions for one frame; None where not possible.
 
     `input_size`: the side S of the network's (1, 3, S, S) input. None when the operators are
-    missing, the graph has no conv2d, or a convolution's input shape cannot be followed.
+    missing, the graph has no conv2d or one inside a nested block, or a convolution's input shape
+    cannot be followed (the walk knows the ops of a ResNet: convolutions, max_pool2d, relu, add,
+    contiguous; the first convolution must read the 3-channel image).
     """
     if not torch.backends.mkldnn.is_available() or not hasattr(torch.ops.mkldnn, "_convolution_pointwise"):
         return None
@@ -85,7 +87,8 @@ def fuse_convolutions(module: torch.jit.ScriptModule, input_size: int) -> torch.
     rewrites = _REWRITES if _residual_adds_plain(graph) else _REWRITES[1:]
     for pattern, replacement in rewrites:
         torch._C._jit_pass_custom_pattern_based_rewrite_graph(pattern, replacement, graph)
-    if graph.findAllNodes("aten::conv2d"):
+    top_level = [n for n in graph.nodes() if n.kind() == FUSED_OPERATOR]
+    if graph.findAllNodes("aten::conv2d") or len(top_level) != len(graph.findAllNodes(FUSED_OPERATOR)):
         return None  # a convolution in a nested block, or of another form: leave the module as it is
     shapes = _input_shapes(graph, input_size)
     if shapes is None:
@@ -97,11 +100,12 @@ def fuse_convolutions(module: torch.jit.ScriptModule, input_size: int) -> torch.
 
 
 def _residual_adds_plain(graph: Any) -> bool:
-    """Whether every `aten::add` of a conv2d's output has alpha 1 (conv + other, as the fused op adds)."""
+    """Whether every `aten::add` of a conv2d's output adds a tensor with alpha 1, as the fused op does."""
+    adds = [list(n.inputs()) for n in graph.findAllNodes("aten::add")]
     return all(
-        _constant(list(node.inputs())[2]) == 1
-        for node in graph.findAllNodes("aten::add")
-        if next(iter(node.inputs())).node().kind() == "aten::conv2d"
+        inputs[1].type().kind() == "TensorType" and _constant(inputs[2]) == 1
+        for inputs in adds
+        if inputs[0].node().kind() == "aten::conv2d"
     )
 
 
@@ -147,8 +151,8 @@ def _input_shapes(graph: Any, size: int) -> list[tuple[Any, list[int]]] | None:
         elif kind == "aten::max_pool2d":
             here = spatial.get(inputs[0].unique())
             kernel, stride, padding, dilation, ceil = (_constant(v) for v in inputs[1:6])
-            if here is not None and None not in (kernel, padding, dilation, ceil):
-                window = (stride or kernel, padding, dilation)
+            if here is not None and None not in (kernel, stride, padding, dilation, ceil):
+                window = (stride or kernel, padding, dilation)  # an empty stride is the kernel's
                 spatial[node.output().unique()] = _window(here, kernel, window, ceil)
         elif kind in _SAME_SHAPE:
             here = next((spatial[v.unique()] for v in inputs if v.unique() in spatial), None)
