@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import logging
 import os
-import statistics
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,10 +26,10 @@ from neuroloc_ros.modelfile.onednn import fuse_convolutions
 from neuroloc_ros.modelfile.precision import (
     AS_STORED,
     AUTO,
-    PROBE_RUNS,
     cast_torchscript,
     check_precision,
     median_ms,
+    medians_ms,
     probe_threads,
     run_precision,
     stored_precision,
@@ -210,21 +208,15 @@ class Localizer:
     def _keep_single_if_faster(self) -> None:
         """Keep the fused form only if FUSED_MARGIN faster at the thread count now set; one INFO line.
 
-        The two are timed in alternation (PROBE_RUNS each, after a warm-up), so that a change in the
-        machine's load favours neither.
+        The two are timed in alternation (precision.medians_ms), so that a change in the machine's
+        load favours neither.
         """
-        assert self.module is not None
-        assert self._single is not None
-        sample, plain, fused = self._test_image(), [], []
-        forms = ((self.module, plain), (self._single, fused))
-        for module, _ in forms:  # warm-up
-            self._forward(module, sample)
-        for _ in range(PROBE_RUNS):
-            for module, times in forms:
-                start = time.perf_counter()
-                self._forward(module, sample)
-                times.append(1e3 * (time.perf_counter() - start))
-        plain_ms, fused_ms = statistics.median(plain), statistics.median(fused)
+        module, single, sample = self.module, self._single, self._test_image()
+        assert module is not None
+        assert single is not None
+        plain_ms, fused_ms = medians_ms(
+            [lambda: self._forward(module, sample), lambda: self._forward(single, sample)]
+        )
         use = fused_ms <= plain_ms * (1.0 - FUSED_MARGIN)
         verb = "run" if use else "do not run"
         self._log(

@@ -17,7 +17,7 @@ no copy, and `Localizer` also checks the copy's outputs against the module's at 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 
@@ -90,11 +90,11 @@ def fuse_convolutions(module: torch.jit.ScriptModule, input_size: int) -> torch.
     top_level = [n for n in graph.nodes() if n.kind() == FUSED_OPERATOR]
     if graph.findAllNodes("aten::conv2d") or len(top_level) != len(graph.findAllNodes(FUSED_OPERATOR)):
         return None  # a convolution in a nested block, or of another form: leave the module as it is
-    shapes = _input_shapes(graph, input_size)
-    if shapes is None:
+    convolutions = _convolutions(graph, input_size)
+    if convolutions is None:
         return None
-    for node, shape in shapes:
-        _prepack(graph, node, shape)
+    for convolution in convolutions:
+        _prepack(graph, convolution)
     torch._C._jit_pass_dce(graph)
     return copy
 
@@ -120,14 +120,24 @@ def _constant(value: Any) -> Any:
     return None
 
 
-def _input_shapes(graph: Any, size: int) -> list[tuple[Any, list[int]]] | None:
-    """(fused node, its input's (1, C, H, W)) for every fused convolution, in order; None if one is unknown.
+class _Convolution(NamedTuple):
+    """A fused node, where its weight is among its inputs, its constants, and its input's (1, C, H, W)."""
+
+    node: Any
+    index: int
+    weight: torch.Tensor
+    params: list[Any]  # padding, stride, dilation, groups
+    shape: list[int]
+
+
+def _convolutions(graph: Any, size: int) -> list[_Convolution] | None:
+    """Every fused convolution, in order, with its input's shape; None if one is unknown.
 
     The first convolution reads the (1, 3, S, S) image; spatial sizes then follow through the
     convolutions, max_pool2d and the ops that keep them (relu, add, contiguous).
     """
     spatial: dict[int, tuple[int, int]] = {}
-    found: list[tuple[Any, list[int]]] = []
+    found: list[_Convolution] = []
     for node in graph.nodes():
         kind, inputs = node.kind(), list(node.inputs())
         if kind == FUSED_OPERATOR:
@@ -145,7 +155,7 @@ def _input_shapes(graph: Any, size: int) -> list[tuple[Any, list[int]]] | None:
                 here = (size, size)  # the network's input image
             if here is None:
                 return None
-            found.append((node, [1, channels, *here]))
+            found.append(_Convolution(node, index, weight, params, [1, channels, *here]))
             window = (stride, padding, dilation)
             spatial[node.output().unique()] = _window(here, weight.shape[2:], window, False)
         elif kind == "aten::max_pool2d":
@@ -178,15 +188,12 @@ def _pair(value: Any) -> list[int]:
     return items * 2 if len(items) == 1 else items
 
 
-def _prepack(graph: Any, node: Any, shape: list[int]) -> None:
-    """Replace `node`'s weight by a constant in oneDNN's blocked layout for inputs of `shape`."""
-    inputs = list(node.inputs())
-    index = _WEIGHT_INPUT[len(inputs)]
-    weight = _constant(inputs[index]).contiguous(memory_format=torch.channels_last)
-    padding, stride, dilation, groups = (_constant(v) for v in inputs[index + 2 : index + 6])
-    packed = torch.ops.mkldnn._reorder_convolution_weight(weight, padding, stride, dilation, groups, shape)
+def _prepack(graph: Any, convolution: _Convolution) -> None:
+    """Replace the node's weight by a constant in oneDNN's blocked layout for inputs of its shape."""
+    weight = convolution.weight.contiguous(memory_format=torch.channels_last)
+    packed = torch.ops.mkldnn._reorder_convolution_weight(weight, *convolution.params, convolution.shape)
     constant = graph.create("prim::Constant")
     constant.t_("value", packed)
     constant.output().setType(torch._C.TensorType.get())
-    constant.insertBefore(node)
-    node.replaceInput(index, constant.output())
+    constant.insertBefore(convolution.node)
+    convolution.node.replaceInput(convolution.index, constant.output())

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -43,6 +43,7 @@ __all__ = [
     "cast_torchscript",
     "check_precision",
     "median_ms",
+    "medians_ms",
     "probe_threads",
     "run_precision",
     "stored_precision",
@@ -143,13 +144,23 @@ def cast_torchscript(module: torch.jit.ScriptModule, precision: str) -> torch.ji
 
 def median_ms(run: Callable[[], object], runs: int = PROBE_RUNS) -> float:
     """Median milliseconds of `runs` calls of `run`, after one warm-up call."""
-    run()
-    times = []
+    return medians_ms([run], runs)[0]
+
+
+def medians_ms(calls: Sequence[Callable[[], object]], runs: int = PROBE_RUNS) -> list[float]:
+    """Median milliseconds of each of `calls`, timed in alternation over `runs` rounds after a warm-up one.
+
+    Alternation lets a change in the machine's load favour none of them.
+    """
+    for call in calls:
+        call()
+    times: list[list[float]] = [[] for _ in calls]
     for _ in range(runs):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return 1e3 * sorted(times)[len(times) // 2]
+        for call, kept in zip(calls, times, strict=True):
+            start = time.perf_counter()
+            call()
+            kept.append(time.perf_counter() - start)
+    return [1e3 * sorted(kept)[len(kept) // 2] for kept in times]
 
 
 def thread_candidates(cores: int) -> list[int]:
