@@ -7,11 +7,7 @@ holds only tensors, dicts, lists, numbers and strings.
 from __future__ import annotations
 
 import os
-import pickle
-import re
 import tempfile
-import warnings
-import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,9 +15,21 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from neuroloc_ros.errors import NeuroLocError, first_line
+from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.files import file_mode, is_torchscript, read_torch_file
 from neuroloc_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
-from neuroloc_ros.modelfile.contract import file_mode
+
+__all__ = [
+    "FORMAT",
+    "OLD_FORMAT",
+    "Checkpoint",
+    "PoseStats",
+    "default_normalization",
+    "is_torchscript",
+    "load_checkpoint",
+    "read_torch_file",
+    "save_checkpoint",
+]
 
 FORMAT = "neuroloc_ros/checkpoint/2"
 OLD_FORMAT = "neuroloc_ros/checkpoint/1"
@@ -97,45 +105,6 @@ def save_checkpoint(path: Path, ckpt: Checkpoint) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-def is_torchscript(path: Path) -> bool:
-    """Whether `path` is a TorchScript archive (torch.jit.save), judged by its zip entries."""
-    try:
-        with zipfile.ZipFile(path) as archive:
-            return any(name.rsplit("/", 1)[-1] == "constants.pkl" for name in archive.namelist())
-    except (zipfile.BadZipFile, OSError, EOFError):
-        return False
-
-
-def read_torch_file(path: Path, what: str) -> Any:
-    """torch.load(weights_only=True) of a file of tensors and plain data, without torch's warnings.
-
-    A pickled object is refused unread (a pickle is never run); a TorchScript archive, an empty,
-    corrupt or foreign file raise a one-line NeuroLocError "PATH: not a readable WHAT (...)".
-    """
-    path = Path(path)
-    if is_torchscript(path):
-        raise NeuroLocError(f"{path}: not a readable {what} (it is an exported TorchScript model)")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
-        why = (
-            f"it holds a pickled {found[1]}; only tensors and plain data are loaded"
-            if found
-            else "not a torch.save file of tensors and plain data"
-        )
-        raise NeuroLocError(f"{path}: not a readable {what} ({why})") from None
-    except EOFError:
-        raise NeuroLocError(f"{path}: not a readable {what} (empty or truncated)") from None
-    except Exception as exc:
-        reason = re.sub(r"\x1b\[[0-9;]*m", "", first_line(exc))[:100]
-        raise NeuroLocError(
-            f"{path}: not a readable {what} (corrupt or truncated: {type(exc).__name__}: {reason})"
-        ) from None
 
 
 def load_checkpoint(path: Path) -> Checkpoint:

@@ -1,7 +1,8 @@
 """The package's import graph, read with `ast`: files as nodes, imports as edges (function-level too).
 
-docs/ARCHITECTURE.md draws the layers; these tests hold the code to them: no import cycle, and no
-import from a lower layer to a higher one.
+docs/ARCHITECTURE.md draws the layers (LAYERS below, from the bottom up); these tests hold the code
+to them: every module in a layer, no import cycle, and no import from a lower layer to a higher one
+(0 arrows back up).
 """
 
 from __future__ import annotations
@@ -14,19 +15,39 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("msg_adapters", "neuroloc_ros")
-BASEMENT = {"neuroloc_ros", "neuroloc_ros.errors"}
-"""The package's version and its error type: every floor may import them."""
-NODE_AND_BAG_TOOLS = (
-    "neuroloc_ros.node",
-    "neuroloc_ros.bag_eval",
-    "neuroloc_ros.bag_scoring",
-    "neuroloc_ros.replay",
-    "neuroloc_ros.demo",
-    "neuroloc_ros.ros_client",
-    "neuroloc_ros.bench",
-    "neuroloc_ros.cli",
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    (
+        "the basement",
+        (
+            "neuroloc_ros",  # the package's version (its __init__ alone, not the packages below it)
+            "neuroloc_ros.errors",
+            "neuroloc_ros.files",
+            "neuroloc_ros.argtypes",
+            "neuroloc_ros.interrupt",
+            "neuroloc_ros.resources",
+        ),
+    ),
+    ("the adapters, bags and grid", ("msg_adapters", "neuroloc_ros.bags", "neuroloc_ros.gridspec")),
+    ("the network", ("neuroloc_ros.model",)),
+    ("the checkpoint", ("neuroloc_ros.checkpoint",)),
+    ("the model file", ("neuroloc_ros.modelfile",)),
+    ("datasets and synthetic scenes", ("neuroloc_ros.data", "neuroloc_ros.synth")),
+    ("the site map", ("neuroloc_ros.sitemap",)),
+    ("evaluation", ("neuroloc_ros.evaluation",)),
+    (
+        "training, export and saliency",
+        ("neuroloc_ros.training", "neuroloc_ros.export", "neuroloc_ros.saliency"),
+    ),
+    ("the node", ("neuroloc_ros.node", "neuroloc_ros.ros_client")),
+    (
+        "the bag tools",
+        ("neuroloc_ros.bag_scoring", "neuroloc_ros.bag_eval", "neuroloc_ros.replay", "neuroloc_ros.demo"),
+    ),
+    ("benchmarks and the CLI", ("neuroloc_ros.bench", "neuroloc_ros.cli")),
 )
-TRAINING_AND_EVALUATION = ("neuroloc_ros.training", "neuroloc_ros.evaluation")
+"""docs/ARCHITECTURE.md's layers from the bottom up: a module may import its own layer and those below."""
+BASEMENT = set(LAYERS[0][1])
+"""The version, the error type and the file helpers: every floor but msg_adapters may import them."""
 
 
 def module_files(root: Path = ROOT) -> dict[str, Path]:
@@ -127,6 +148,33 @@ def inside(name: str, prefixes: tuple[str, ...]) -> bool:
     return any(name == p or name.startswith(p + ".") for p in prefixes)
 
 
+def layer_of(name: str) -> int | None:
+    """The index in LAYERS of a module's layer (None: a module no layer names)."""
+    if name == "neuroloc_ros":
+        return 0
+    for index, (_, prefixes) in enumerate(LAYERS):
+        if inside(name, tuple(p for p in prefixes if p != "neuroloc_ros")):
+            return index
+    return None
+
+
+def unplaced(edges: dict[str, set[str]]) -> list[str]:
+    """Modules that no layer of LAYERS holds (each must be placed, or the layer check misses it)."""
+    return sorted(n for n in edges if layer_of(n) is None)
+
+
+def arrows_up(edges: dict[str, set[str]]) -> list[str]:
+    """Every import from a layer to a higher one, as 'importer -> imported (lower layer is below higher)'."""
+    found = []
+    for importer, imported in sorted((a, b) for a, targets in edges.items() for b in targets):
+        low, high = layer_of(importer), layer_of(imported)
+        if low is not None and high is not None and high > low:
+            found.append(
+                f"{importer} -> {imported} ({LAYERS[low][0]} is below {LAYERS[high][0]}: an arrow back up)"
+            )
+    return found
+
+
 def layer_violations(edges: dict[str, set[str]], external: dict[str, set[str]]) -> list[str]:
     """Every import that breaks a rule of docs/ARCHITECTURE.md, as 'importer -> imported (rule)'."""
     rules: list[tuple[tuple[str, ...], Callable[[str], bool], str]] = [
@@ -142,42 +190,23 @@ def layer_violations(edges: dict[str, set[str]], external: dict[str, set[str]]) 
             ),
             "the bags wing is the ground floor",
         ),
-        (
-            ("neuroloc_ros.model",),
-            lambda n: inside(
-                n,
-                (
-                    "neuroloc_ros.data",
-                    "neuroloc_ros.modelfile",
-                    "neuroloc_ros.export",
-                    *TRAINING_AND_EVALUATION,
-                    *NODE_AND_BAG_TOOLS,
-                ),
-            ),
-            "the network is below data, the model file, training, evaluation, node and bag tools",
-        ),
-        (
-            ("neuroloc_ros.modelfile",),
-            lambda n: inside(
-                n,
-                ("neuroloc_ros.data", "neuroloc_ros.export", *TRAINING_AND_EVALUATION, *NODE_AND_BAG_TOOLS),
-            ),
-            "the model-file wing is below data, training, evaluation, node and bag tools",
-        ),
-        (
-            ("neuroloc_ros.sitemap",),
-            lambda n: inside(n, (*TRAINING_AND_EVALUATION, *NODE_AND_BAG_TOOLS)),
-            "the site map's stages are below training, evaluation, node and bag tools",
-        ),
     ]
     found = []
     for importer, imported in sorted((a, b) for a, targets in edges.items() for b in targets):
         for where, broken, rule in rules:
             if inside(importer, where) and broken(imported):
                 found.append(f"{importer} -> {imported} ({rule})")
+    found.extend(arrows_up(edges))
     for importer, names in sorted(external.items()):
         if inside(
-            importer, ("msg_adapters", "neuroloc_ros.bags", "neuroloc_ros.model", "neuroloc_ros.modelfile")
+            importer,
+            (
+                "msg_adapters",
+                "neuroloc_ros.bags",
+                "neuroloc_ros.model",
+                "neuroloc_ros.checkpoint",
+                "neuroloc_ros.modelfile",
+            ),
         ):
             found.extend(
                 f"{importer} -> {n} (no ROS client below the node)" for n in sorted(names) if n == "rclpy"
@@ -190,7 +219,17 @@ def test_the_graph_is_read_from_the_sources():
     assert "neuroloc_ros.modelfile.contract" in edges["neuroloc_ros.modelfile.reader"]
     assert "neuroloc_ros.modelfile.build" in edges["neuroloc_ros.export"]  # a function-level import
     assert "rclpy" in external["neuroloc_ros.node.neuroloc_node"]
+    assert "neuroloc_ros.files" in edges["neuroloc_ros.model.resnet"]
     assert len(edges) > 50
+
+
+def test_a_module_outside_every_layer_is_found(tmp_path):
+    (tmp_path / "neuroloc_ros").mkdir()
+    (tmp_path / "neuroloc_ros" / "__init__.py").write_text("")
+    (tmp_path / "neuroloc_ros" / "newcomer.py").write_text("")
+    (tmp_path / "msg_adapters").mkdir()
+    edges, _ = import_graph(tmp_path)
+    assert unplaced(edges) == ["neuroloc_ros.newcomer"]
 
 
 def test_the_import_graph_has_no_cycle():
@@ -198,8 +237,14 @@ def test_the_import_graph_has_no_cycle():
     assert cycles(edges) == []
 
 
+def test_every_module_has_a_layer():
+    edges, _ = import_graph()
+    assert unplaced(edges) == []
+
+
 def test_no_import_climbs_to_a_higher_layer():
     edges, external = import_graph()
+    assert arrows_up(edges) == []  # 0 arrows back up, function-level imports counted
     assert layer_violations(edges, external) == []
 
 
@@ -225,8 +270,29 @@ def test_the_model_file_wing_imports_only_downwards():
         ),
         ("neuroloc_ros/bags/types.py", "from neuroloc_ros.gridspec import GridSpec", "ground floor"),
         ("neuroloc_ros/model/loss.py", "import rclpy", "no ROS client"),
-        ("neuroloc_ros/model/loss.py", "from neuroloc_ros.data import open_dataset", "the network is below"),
-        ("neuroloc_ros/modelfile/reader.py", "from neuroloc_ros.node import params", "wing is below"),
+        (
+            "neuroloc_ros/model/loss.py",
+            "from neuroloc_ros.data import open_dataset",
+            "the network is below datasets",
+        ),
+        (
+            "neuroloc_ros/modelfile/reader.py",
+            "from neuroloc_ros.node import params",
+            "the model file is below",
+        ),
+        # the two arrows issue 27 removed, as function-level imports
+        (
+            "neuroloc_ros/model/resnet.py",
+            "from neuroloc_ros.checkpoint import load_checkpoint",
+            "the network is below the checkpoint",
+        ),
+        (
+            "neuroloc_ros/checkpoint.py",
+            "from neuroloc_ros.modelfile.contract import METADATA_FILE",
+            "the checkpoint is below the model file",
+        ),
+        ("neuroloc_ros/sitemap/build.py", "from neuroloc_ros.training import cli", "the site map is below"),
+        ("neuroloc_ros/files.py", "from neuroloc_ros.model import config", "the basement is below"),
     ],
 )
 def test_a_bad_import_is_found(tmp_path, importer, line, rule):

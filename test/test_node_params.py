@@ -60,12 +60,12 @@ def test_bad_values_raise_with_a_reason(name, value, reason):
         NodeSettings.from_values(defaults() | {name: value})
 
 
-def test_every_parameter_is_documented_in_the_readme_and_the_example_file():
+def test_every_parameter_is_documented_in_the_node_page_and_the_example_file():
     root = Path(__file__).resolve().parents[1]
-    readme = (root / "README.md").read_text()
+    reference = (root / "docs" / "node.md").read_text()  # the parameter table (test_docs.py: defaults too)
     example = yaml.safe_load((root / "config" / "neuroloc.yaml").read_text())["neuroloc"]["ros__parameters"]
     for spec in parameter_specs():
-        assert f"| `{spec.name}` |" in readme, spec.name
+        assert f"| `{spec.name}` |" in reference, spec.name
         if spec.name != "model_path":  # the example leaves the bundled model
             assert spec.name in example, spec.name
             assert type(example[spec.name]) is type(spec.default), spec.name

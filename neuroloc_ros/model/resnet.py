@@ -12,6 +12,7 @@ import torch
 from torch import Tensor, nn
 
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.files import read_torch_file
 
 
 class BasicBlock(nn.Module):
@@ -122,8 +123,6 @@ def load_resnet_weights(encoder: ResNetEncoder, file: Path) -> int:
     Missing or unexpected keys, shape mismatches and non-finite values raise NeuroLocError naming
     the file.
     """
-    from neuroloc_ros.checkpoint import read_torch_file
-
     if Path(file).is_dir():
         raise NeuroLocError(f"{file}: is a directory, not a backbone weight file")
     if not Path(file).is_file():

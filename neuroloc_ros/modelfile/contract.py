@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.files import file_mode
 
 if TYPE_CHECKING:
     import numpy as np
@@ -197,13 +197,6 @@ def check_outputs(path: Path, outputs: Any, batch: int) -> None:
                 f"{path}: not a NeuroLoc model (output {name} has shape {np.shape(outputs[name])}, "
                 f"not {(batch, *shape)})"
             )
-
-
-def file_mode() -> int:
-    """The mode a new file gets from `open`: 0o666 less the process's umask."""
-    mask = os.umask(0o022)  # read by setting it: os has no getter; restored at once
-    os.umask(mask)
-    return 0o666 & ~mask
 
 
 def write_atomically(out: Path, save: Callable[[Path], None]) -> Path:
