@@ -37,8 +37,9 @@ neuroloc:
     refine_candidates: 8              # keyframes nearest NeuroLoc's pose to match against
     refine_min_inliers: 30            # PnP inliers a refined pose needs
     refine_ransac_error_px: 6.0       # inlier reprojection error, pixels
-    refine_max_correction_m: 1.5      # a refined pose further from NeuroLoc's falls back
-    refine_max_correction_deg: 30.0
+    refine_max_correction_m: 0.0      # further from NeuroLoc's needs overwhelming evidence; 0 = the map's limit
+    refine_max_correction_deg: 0.0    # the same for rotation; 0 = the map's (3x NeuroLoc's p90, 30-90 deg)
+    refine_strong_inliers: 100        # inliers over a fifth of the image that accept a pose beyond the limits
     # Gating: a frame failing a check goes to ~/pose_rejected only, counted in /diagnostics.
     min_confidence: 0.1         # refined frames (and calibrated models); fallbacks have 0; 0 = off
     max_jump_m: 0.5             # allowed jump from the last accepted pose, plus max_speed_mps x dt; 0 = off

@@ -3,21 +3,40 @@
 A pose regressor answers for the camera it was trained with. An image of the same scene taken with
 other intrinsics (a zoom, another lens, a crop) maps to the training camera's image by the
 homography K_train * K_live^-1, when the two share the optical centre and orientation, which is
-exactly the case of a pure intrinsics change. Distortion is not modelled (plumb_bob images are
+exactly the case of a pure intrinsics change. The warp models no distortion (plumb_bob images are
 expected rectified, as image_proc publishes them).
+
+A lens's distortion (`Distortion`: OpenCV's radial-tangential model or its fisheye one) acts in
+normalised image coordinates, so it is the same at every resolution of the camera (`scaled_camera`);
+`undistort_points` gives the ideal pixel coordinates of image points under the same K, which is
+what pose estimation from points (PnP) wants, and `check_distortion` refuses coefficients that do
+not invert over the image.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import NamedTuple, Protocol, cast
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CameraInfoError", "CameraInfoFields", "PinholeCamera", "camera_difference", "warp_to_camera"]
+__all__ = [
+    "CameraInfoError",
+    "CameraInfoFields",
+    "Distortion",
+    "PinholeCamera",
+    "camera_difference",
+    "check_distortion",
+    "distort_points",
+    "same_aspect",
+    "scaled_camera",
+    "undistort_points",
+    "warp_to_camera",
+]
 
 
 # Focal lengths a usable pinhole camera can have, as a share of the image's longer side: 0.05 is a
@@ -127,3 +146,182 @@ def warp_to_camera(rgb: NDArray[np.uint8], live: PinholeCamera, train: PinholeCa
         rgb, _homography(live, train), (train.width, train.height), flags=cv2.INTER_LINEAR
     )
     return cast(NDArray[np.uint8], warped)
+
+
+def same_aspect(size: tuple[int, int], other: tuple[int, int]) -> bool:
+    """Whether two (width, height) image sizes are resizes of one another, within a pixel of rounding."""
+    (w, h), (ow, oh) = size, other
+    return abs(w * oh - h * ow) < max(w, ow) + max(h, oh)
+
+
+def scaled_camera(camera: PinholeCamera, width: int, height: int) -> PinholeCamera:
+    """The same lens at another resolution of the same aspect: K scaled by the ratio of the sizes.
+
+    fx and cx scale by width / camera.width, fy and cy by height / camera.height; a size whose
+    aspect differs by more than a pixel of rounding (a crop, not a resize) is a CameraInfoError.
+    A lens's `Distortion` is the same at both sizes.
+    """
+    if int(width) <= 0 or int(height) <= 0:
+        raise CameraInfoError(f"image size {width}x{height} is empty")
+    if not same_aspect((width, height), (camera.width, camera.height)):
+        raise CameraInfoError(
+            f"a {width}x{height} image is not a resize of the {camera.width}x{camera.height} camera's "
+            "(another aspect ratio)"
+        )
+    sx, sy = width / camera.width, height / camera.height
+    k = [camera.fx * sx, 0.0, camera.cx * sx, 0.0, camera.fy * sy, camera.cy * sy, 0.0, 0.0, 1.0]
+    return PinholeCamera.from_k(k, width, height)
+
+
+DISTORTION_COUNTS: dict[str, tuple[int, ...]] = {"none": (0,), "opencv": (4, 5, 8), "fisheye": (4,)}
+"""How many coefficients each distortion model takes."""
+ROS_DISTORTION_MODELS = {"plumb_bob": "opencv", "rational_polynomial": "opencv", "equidistant": "fisheye"}
+"""CameraInfo.distortion_model -> the model here."""
+# Iterate the undistortion to convergence (OpenCV's default is 5 steps, short of it in the corners).
+_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+ROUND_TRIP_PX = 1.0
+"""How far a corner of the image may come back from undistorting and distorting it again."""
+_RAY_SAMPLES = 64
+
+
+def _without_zero_tail(values: tuple[float, ...]) -> tuple[float, ...]:
+    """OpenCV coefficients at their shortest length: k4 k5 k6 all 0 drop (8 -> 5), then k3 0 (5 -> 4)."""
+    if len(values) == 8 and not any(values[5:]):
+        values = values[:5]
+    if len(values) == 5 and not values[4]:
+        values = values[:4]
+    return values
+
+
+@dataclass(frozen=True)
+class Distortion:
+    """A lens's distortion, in normalised image coordinates (the same at any resolution).
+
+    `model` "none"; "opencv": k1 k2 p1 p2 [k3 [k4 k5 k6]] in OpenCV's order (CameraInfo plumb_bob
+    and rational_polynomial, nerfstudio OPENCV); "fisheye": k1 k2 k3 k4 (CameraInfo equidistant,
+    nerfstudio OPENCV_FISHEYE, cv2.fisheye). Stored canonically, so equal lenses compare equal:
+    trailing zero terms of "opencv" are dropped (8 -> 5 -> 4 coefficients) and all-zero
+    coefficients are "none". CameraInfoError when the model, count or values are not usable.
+    """
+
+    model: str = "none"
+    coefficients: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.model not in DISTORTION_COUNTS:
+            raise CameraInfoError(
+                f"distortion model {self.model!r} is not one of {', '.join(DISTORTION_COUNTS)}"
+            )
+        try:
+            values = tuple(float(v) for v in self.coefficients)
+        except (TypeError, ValueError):
+            raise CameraInfoError(f"distortion coefficients {self.coefficients!r} are not numbers") from None
+        if not all(math.isfinite(v) for v in values):
+            raise CameraInfoError(f"{self.model} distortion coefficients {values} are not all finite")
+        model = self.model
+        if not any(values):
+            model, values = "none", ()
+        elif len(values) not in DISTORTION_COUNTS[model]:
+            counts = " or ".join(str(n) for n in DISTORTION_COUNTS[model])
+            raise CameraInfoError(f"{model} distortion takes {counts} coefficients, got {len(values)}")
+        if model == "opencv":
+            values = _without_zero_tail(values)
+        object.__setattr__(self, "model", model)
+        object.__setattr__(self, "coefficients", values)
+
+    @classmethod
+    def from_camera_info(cls, distortion_model: str, d: Sequence[float] | NDArray[np.float64]) -> Distortion:
+        """From CameraInfo's distortion_model and D ("" or all-zero D: none)."""
+        values = tuple(float(v) for v in np.asarray(d, dtype=np.float64).reshape(-1))
+        if not distortion_model or not any(values):
+            return cls()
+        if distortion_model not in ROS_DISTORTION_MODELS:
+            raise CameraInfoError(
+                f"distortion_model {distortion_model!r} is not one of {', '.join(ROS_DISTORTION_MODELS)}"
+            )
+        return cls(ROS_DISTORTION_MODELS[distortion_model], values)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, object]) -> Distortion:
+        """From `to_dict`'s form (a file header); CameraInfoError if it is not one."""
+        try:
+            return cls(str(values["model"]), tuple(cast(Sequence[float], values["coefficients"])))
+        except (KeyError, TypeError):
+            raise CameraInfoError(f"distortion {dict(values)!r} is not a model and coefficients") from None
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-able: {"model": ..., "coefficients": [...]}."""
+        return {"model": self.model, "coefficients": list(self.coefficients)}
+
+
+def _points(uv_N2: NDArray[np.float64]) -> NDArray[np.float64]:
+    points = np.asarray(uv_N2, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(f"expected points of shape (N, 2), got {points.shape}")
+    return points
+
+
+def undistort_points(
+    uv_N2: NDArray[np.float64], camera: PinholeCamera, distortion: Distortion
+) -> NDArray[np.float64]:
+    """Ideal (undistorted) pixel coordinates of image points, under the same K (the identity for none)."""
+    points = _points(uv_N2)
+    if distortion.model == "none" or len(points) == 0:
+        return points.copy()
+    k, d = camera.matrix(), np.array(distortion.coefficients)
+    src = points.reshape(-1, 1, 2)
+    if distortion.model == "fisheye":
+        ideal = cv2.fisheye.undistortPoints(src, k, d, R=None, P=k, criteria=_CRITERIA)
+    else:
+        ideal = cv2.undistortPoints(src, k, d, R=None, P=k, criteria=_CRITERIA)
+    return cast(NDArray[np.float64], np.asarray(ideal, dtype=np.float64).reshape(-1, 2))
+
+
+def distort_points(
+    uv_N2: NDArray[np.float64], camera: PinholeCamera, distortion: Distortion
+) -> NDArray[np.float64]:
+    """Where ideal pixel coordinates (under K) land in the image the lens takes: undistort's inverse."""
+    points = _points(uv_N2)
+    if distortion.model == "none" or len(points) == 0:
+        return points.copy()
+    k, d = camera.matrix(), np.array(distortion.coefficients)
+    xy_N2 = (points - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
+    if distortion.model == "fisheye":
+        seen = cv2.fisheye.distortPoints(xy_N2.reshape(-1, 1, 2), k, d)
+    else:
+        rays_N3 = np.column_stack([xy_N2, np.ones(len(xy_N2))])
+        seen, _ = cv2.projectPoints(rays_N3, np.zeros(3), np.zeros(3), k, d)
+    return cast(NDArray[np.float64], np.asarray(seen, dtype=np.float64).reshape(-1, 2))
+
+
+def check_distortion(camera: PinholeCamera, distortion: Distortion) -> None:
+    """CameraInfoError (one line) unless the distortion inverts over the whole image.
+
+    The image's corners, undistorted and distorted again, must come back within ROUND_TRIP_PX,
+    and the distortion must not fold over: along the ray from the principal point to each
+    undistorted corner, the distorted point must move steadily out towards that corner.
+    """
+    if distortion.model == "none":
+        return
+    w, h = float(camera.width), float(camera.height)
+    corners_N2 = np.array([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]])
+    size = f"{camera.width}x{camera.height}"
+    where = f"the {distortion.model} distortion {list(distortion.coefficients)} of the {size} image"
+    ideal_N2 = undistort_points(corners_N2, camera, distortion)
+    back = np.linalg.norm(distort_points(ideal_N2, camera, distortion) - corners_N2, axis=1)
+    if not (np.all(np.isfinite(ideal_N2)) and np.all(back <= ROUND_TRIP_PX)):
+        worst = float(np.nan_to_num(back, nan=np.inf).max())
+        raise CameraInfoError(f"{where} does not invert at its corners (one comes back {worst:.3g} px away)")
+    centre = np.array([camera.cx, camera.cy])
+    steps = np.linspace(0.0, 1.0, _RAY_SAMPLES + 1)[1:, None]
+    for corner, target in zip(corners_N2, ideal_N2, strict=True):
+        outward = corner - centre
+        reach = float(np.linalg.norm(outward))
+        if reach == 0.0:
+            continue
+        seen = distort_points(centre + steps * (target - centre), camera, distortion)
+        progress = (seen - centre) @ (outward / reach)
+        if progress[0] <= 0.0 or np.any(np.diff(progress) <= 0.0):
+            raise CameraInfoError(
+                f"{where} folds over between the principal point and corner {corner.tolist()}"
+            )

@@ -170,7 +170,7 @@ def built(map_scene: Path, tiny_model: Path, tmp_path_factory: pytest.TempPathFa
     """`neuroloc map build` of map_scene's training split for tiny_model: (map path, its output)."""
     out = tmp_path_factory.mktemp("maps") / "scene.map"
     command = [sys.executable, "-m", "neuroloc_ros.cli", "map", "build", "7scenes", str(map_scene)]
-    command += ["--model", str(tiny_model), "-o", str(out), "--quiet"]
+    command += ["--model", str(tiny_model), "-o", str(out), "--quiet", "--feature", "orb"]
     result = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
     assert result.returncode == 0, result.stderr
     return out, result.stdout

@@ -56,7 +56,7 @@ def test_the_node_publishes_the_refined_pose_and_counts_it(probe, map_scene):
 
 
 def test_a_fallback_keeps_neurolocs_pose_and_the_default_gate_holds_it_back(probe, map_scene):
-    tight = {"refine_max_correction_m": 0.001, "refine_max_correction_deg": 0.01}
+    tight = {"refine_max_correction_m": 0.001, "refine_max_correction_deg": 0.01, "refine_strong_inliers": 0}
     assert all(r.successful for r in probe.set(max_jump_m=0.0, max_jump_deg=0.0, min_confidence=0.1, **tight))
     test = open_dataset("7scenes", map_scene, "test")
     before = probe.latest()

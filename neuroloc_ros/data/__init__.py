@@ -17,7 +17,8 @@ FORMATS: dict[str, tuple[str, tuple[str, ...]]] = {
     "7scenes": ("neuroloc_ros.data.sevenscenes:load", ()),
     "cambridge": ("neuroloc_ros.data.cambridge:load", ()),
     "robotcar": ("neuroloc_ros.data.robotcar:load", ("robotcar_poses",)),
-    "nerfstudio": ("neuroloc_ros.data.nerfstudio:load", ("holdout", "strict")),
+    "nerfstudio": ("neuroloc_ros.data.nerfstudio:load", ("holdout", "strict", "downscale")),
+    "llff": ("neuroloc_ros.data.llff:load", ("holdout", "downscale")),
     "bag": ("neuroloc_ros.data.bag:load", ("image_topic", "gt_topic", "max_gap_ms", "holdout")),
 }
 SPLITS = ("train", "test")
@@ -60,8 +61,15 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         metavar="N",
         default=None,
-        help="nerfstudio/bag: every Nth frame is the test split (nerfstudio default 8; bag default 0: "
-        "the whole bag in both splits)",
+        help="nerfstudio/llff/bag: every Nth frame is the test split (nerfstudio and llff default 8; "
+        "bag default 0: the whole bag in both splits)",
+    )
+    group.add_argument(
+        "--downscale",
+        type=int,
+        metavar="N",
+        default=None,
+        help="nerfstudio/llff: read the 1/N images of the images_N folder (intrinsics scaled to them)",
     )
     group.add_argument(
         "--image-topic", default=bags.IMAGE_TOPIC, help="bag: Image or CompressedImage topic (%(default)s)"

@@ -1,5 +1,6 @@
 """The one dataset interface every format loader implements: frames with poses, images on demand."""
 
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -8,13 +9,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from msg_adapters.camera import CameraInfoError, PinholeCamera
+from msg_adapters.camera import CameraInfoError, Distortion, PinholeCamera, same_aspect
 from msg_adapters.pose import canonical, matrix_to_quat
 from neuroloc_ros.errors import NeuroLocError
 
 DEPTH_INVALID = 65535
 NOMINAL_FRAME_NS = 33_333_333
 """Frame spacing (30 Hz) used as the timestamp of formats that record no time."""
+NO_DISTORTION = Distortion()
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
@@ -25,6 +28,7 @@ class Frame:
     metres, orientation a unit quaternion w first with w >= 0. `image` is the image file, or
     the bag holding it with `bag_time_ns` (and `bag_index` among messages at that bag time).
     `depth` is a depth image registered to it (7-Scenes: uint16 millimetres, 0 and 65535 invalid).
+    `distortion` is the lens's (none unless the format records one).
     """
 
     position: NDArray[np.float64]
@@ -36,6 +40,7 @@ class Frame:
     bag_time_ns: int | None = None
     bag_index: int = 0
     depth: Path | None = None
+    distortion: Distortion = NO_DISTORTION
 
 
 def make_frame(
@@ -65,6 +70,39 @@ def read_image_file(path: Path) -> NDArray[np.uint8]:
     if bgr is None:
         raise NeuroLocError(f"{path}: not a readable image")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file (reads that one file)."""
+    height, width = read_image_file(path).shape[:2]
+    return width, height
+
+
+def image_scale(declared: tuple[int, int], image: tuple[int, int], where: str) -> tuple[float, float]:
+    """(sx, sy) taking intrinsics at the `declared` (width, height) to the images' own size.
+
+    (1, 1) when the sizes match; when the images are a uniform downscale of the declared size
+    (nerfstudio's and LLFF's images_2/4/8: one factor in x and y within a pixel of rounding) the
+    ratios of the sizes, with one INFO line saying so; otherwise one line naming both sizes.
+    """
+    (width, height), (declared_w, declared_h) = image, declared
+    if image == declared:
+        return 1.0, 1.0
+    if width > declared_w or height > declared_h or not same_aspect(image, declared):
+        raise NeuroLocError(
+            f"{where}: the images are {width}x{height}, neither the declared {declared_w}x{declared_h} "
+            "nor a uniform downscale of it"
+        )
+    log.info(
+        "%s: the images are %dx%d, 1/%.3g of the declared %dx%d: intrinsics scaled to them",
+        where,
+        width,
+        height,
+        declared_w / width,
+        declared_w,
+        declared_h,
+    )
+    return width / declared_w, height / declared_h
 
 
 @dataclass
@@ -144,6 +182,18 @@ class PoseDataset:
             return PinholeCamera.from_k(k, width, height)
         except CameraInfoError as exc:
             raise NeuroLocError(f"{self.root}: the {self.name} intrinsics are unusable ({exc})") from None
+
+    def distortion(self) -> Distortion:
+        """The lens distortion of the images (none for formats that record none); all frames must agree."""
+        first = self.frames[0]
+        other = next((f for f in self.frames if f.distortion != first.distortion), None)
+        if other is not None:
+            raise NeuroLocError(
+                f"{self.root}: the {self.name} frames disagree on the lens distortion "
+                f"({first.image.name}: {first.distortion.to_dict()}, {other.image.name}: "
+                f"{other.distortion.to_dict()})"
+            )
+        return first.distortion
 
     def describe(self) -> dict[str, object]:
         """Frames, sequences, position bounds and pose mean / standard deviation (reads no image)."""

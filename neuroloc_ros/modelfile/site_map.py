@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from msg_adapters.camera import CameraInfoError, PinholeCamera
+from msg_adapters.camera import CameraInfoError, Distortion, PinholeCamera, check_distortion
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.modelfile.contract import write_atomically
 
@@ -38,6 +38,7 @@ __all__ = [
     "DESCRIPTOR_BYTES",
     "MAP_FORMAT",
     "MAP_SUFFIX",
+    "SCALE_FIELDS",
     "THUMBNAIL_SIZE",
     "SiteMap",
     "read_site_map",
@@ -55,6 +56,17 @@ DESCRIPTOR_BYTES = {"orb": 32, "sift": 128}
 THUMBNAIL_SIZE = (32, 24)
 """The retrieval thumbnail's width and height (neuroloc_ros.sitemap.thumbnails)."""
 MAX_FEATURES = 100_000
+SCALE_FIELDS = (
+    "camera_extent",
+    "scene_extent",
+    "spacing",
+    "neuroloc_frames",
+    "neuroloc_p90",
+    "neuroloc_p90_deg",
+    "calibration_median",
+)
+"""What a map measured of its scene (neuroloc_ros.sitemap.scale); the header may add what follows."""
+MAX_SCALE_VALUE = 1e12
 ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
     "keyframe_position_K3": ("float64", ("K", "3")),
     "keyframe_orientation_K4": ("float64", ("K", "4")),
@@ -79,6 +91,10 @@ class SiteMap:
     calibration: dict[str, float] = field(default_factory=dict)
     build: dict[str, Any] = field(default_factory=dict)
     contents_sha256: str = ""
+    scale: dict[str, float] = field(default_factory=dict)
+    """Empty for maps of releases before the scale (they are judged by room-sized constants)."""
+    distortion: Distortion = field(default_factory=Distortion)
+    """The keyframe camera's lens: keypoints are undistorted before triangulation and PnP."""
 
     @property
     def keyframes(self) -> int:
@@ -96,12 +112,14 @@ class SiteMap:
             "format": MAP_FORMAT,
             "model_sha256": self.model_sha256,
             "camera": self.camera.to_dict(),
+            "distortion": self.distortion.to_dict(),
             "feature": self.feature,
             "max_features": self.max_features,
             "keyframes": self.keyframes,
             "points": self.points,
             "observations": int(self.arrays["observation_point_O"].shape[0]),
             "calibration": self.calibration,
+            "scale": self.scale or "not recorded (an older map: rebuild it)",
             "build": self.build,
             "contents_sha256": self.contents_sha256,
         }
@@ -161,16 +179,19 @@ def _check_shapes(path: Path, arrays: dict[str, NDArray[Any]], feature: str) -> 
 def write_site_map(site_map: SiteMap, out: Path) -> Path:
     """Write `site_map` to `out` atomically; returns the path."""
     _check_fields(Path(out), site_map.feature, site_map.max_features, site_map.calibration)
+    _check_scale(Path(out), site_map.scale)
     _check_shapes(Path(out), site_map.arrays, site_map.feature)
     entries = {f"{name}.npy": _npy_bytes(site_map.arrays[name]) for name in ARRAYS}
     header: dict[str, Any] = {
         "format": MAP_FORMAT,
         "model_sha256": site_map.model_sha256,
         "camera": site_map.camera.to_dict(),
+        **({"distortion": site_map.distortion.to_dict()} if site_map.distortion.model != "none" else {}),
         "feature": site_map.feature,
         "max_features": site_map.max_features,
         "calibration": site_map.calibration,
         "build": site_map.build,
+        **({"scale": site_map.scale} if site_map.scale else {}),
         "arrays": {
             name: [str(site_map.arrays[name].dtype), list(site_map.arrays[name].shape)] for name in ARRAYS
         },
@@ -226,6 +247,25 @@ def _check_fields(path: Path, feature: object, max_features: object, calibration
             raise NeuroLocError(f"{path}: site map calibration {scale} {calibration[scale]!r} is not > 0")
 
 
+def _check_scale(path: Path, scale: object) -> None:
+    """A map's `scale`: empty (older maps), or every SCALE_FIELDS number, each finite and in range."""
+    if scale == {}:
+        return
+    if not isinstance(scale, dict) or not all(isinstance(k, str) for k in scale):
+        raise NeuroLocError(f"{path}: site map scale is not a mapping")
+    for name in SCALE_FIELDS:
+        if name not in scale:
+            raise NeuroLocError(f"{path}: site map scale has no {name}")
+    for name, value in scale.items():
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise NeuroLocError(f"{path}: site map scale {name} {value!r} is not a finite number")
+        if not 0.0 <= value <= MAX_SCALE_VALUE:
+            raise NeuroLocError(f"{path}: site map scale {name} {value!r} is outside 0..{MAX_SCALE_VALUE:g}")
+    for name in ("camera_extent", "scene_extent", "spacing"):
+        if not scale[name] > 0.0:
+            raise NeuroLocError(f"{path}: site map scale {name} {scale[name]!r} is not > 0")
+
+
 def _read_entries(path: Path, archive: zipfile.ZipFile, header: dict[str, Any]) -> dict[str, bytes]:
     declared = header.get("entry_bytes")
     if not isinstance(declared, dict) or set(declared) != {f"{n}.npy" for n in ARRAYS}:
@@ -264,6 +304,8 @@ def read_site_map(path: Path) -> SiteMap:
         header.get("calibration"),
     )
     _check_fields(path, feature, max_features, calibration if calibration is not None else {})
+    scale = header.get("scale", {})
+    _check_scale(path, scale)
     arrays: dict[str, NDArray[Any]] = {}
     for name in ARRAYS:
         try:
@@ -276,9 +318,14 @@ def read_site_map(path: Path) -> SiteMap:
     camera_fields, build = header.get("camera"), header.get("build")
     if not isinstance(camera_fields, dict) or not isinstance(build, dict | None):
         raise NeuroLocError(f"{path}: site map camera or build is not a mapping")
+    lens = header.get("distortion", {"model": "none", "coefficients": []})
+    if not isinstance(lens, dict):
+        raise NeuroLocError(f"{path}: site map distortion is not a mapping")
     try:
         camera = PinholeCamera.from_dict(camera_fields)
-    except CameraInfoError as exc:
+        distortion = Distortion.from_dict(lens)
+        check_distortion(camera, distortion)
+    except (CameraInfoError, OverflowError) as exc:
         raise NeuroLocError(f"{path}: site map {exc}") from None
     return SiteMap(
         model_sha256=str(header.get("model_sha256", "")),
@@ -289,4 +336,6 @@ def read_site_map(path: Path) -> SiteMap:
         calibration={str(k): float(v) for k, v in (calibration or {}).items()},
         build=dict(build or {}),
         contents_sha256=str(header["contents_sha256"]),
+        scale={str(k): float(v) for k, v in scale.items()},
+        distortion=distortion,
     )

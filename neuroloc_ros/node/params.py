@@ -60,6 +60,7 @@ REFINE_PARAMETERS = frozenset(
         "refine_ransac_error_px",
         "refine_max_correction_m",
         "refine_max_correction_deg",
+        "refine_strong_inliers",
     }
 )
 # Parameters whose change means a new image subscription.
@@ -186,14 +187,22 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
         ParameterSpec(
             "refine_max_correction_m",
             refine.max_correction_m,
-            "a refined pose further from NeuroLoc's falls back to NeuroLoc's",
+            "a refined pose further from NeuroLoc's (in the map's units) needs overwhelming evidence "
+            "(refine_strong_inliers); 0 = the map's own limit, 3x NeuroLoc's p90 error measured at build",
             (0.0, 1e6),
         ),
         ParameterSpec(
             "refine_max_correction_deg",
             refine.max_correction_deg,
-            "the same for the rotation",
+            "the same for the rotation (0 = the map's own: 3x NeuroLoc's p90, 30 to 90 degrees)",
             (0.0, 180.0),
+        ),
+        ParameterSpec(
+            "refine_strong_inliers",
+            refine.strong_inliers,
+            "PnP inliers (over a fifth of the image) that accept a pose beyond the correction limits "
+            "(0 = never: the limits are a leash)",
+            (0, 100_000),
         ),
         ParameterSpec(
             "min_confidence",
@@ -306,6 +315,7 @@ class NodeSettings:
     refine_ransac_error_px: float
     refine_max_correction_m: float
     refine_max_correction_deg: float
+    refine_strong_inliers: int
     min_confidence: float
     max_jump_m: float
     max_jump_deg: float
@@ -364,6 +374,7 @@ class NodeSettings:
             refine_ransac_error_px=numbers["refine_ransac_error_px"],
             refine_max_correction_m=numbers["refine_max_correction_m"],
             refine_max_correction_deg=numbers["refine_max_correction_deg"],
+            refine_strong_inliers=int(numbers["refine_strong_inliers"]),
             min_confidence=numbers["min_confidence"],
             max_jump_m=numbers["max_jump_m"],
             max_jump_deg=numbers["max_jump_deg"],
@@ -399,6 +410,7 @@ class NodeSettings:
             ransac_error_px=self.refine_ransac_error_px,
             max_correction_m=self.refine_max_correction_m,
             max_correction_deg=self.refine_max_correction_deg,
+            strong_inliers=self.refine_strong_inliers,
         )
 
     def site_map_path(self) -> Path | None:

@@ -1,20 +1,31 @@
 """Building a site map from a training set with known poses, for one model file (`neuroloc map build`).
 
-Stages, each in its own module: keyframes by pose spacing (keyframes.py), local features
-(features.py), pairs of keyframes near in pose, matched and triangulated from their known poses
-(triangulate.py). The refinement's covariance is calibrated on the held-out tail of each training
-sequence (the model-selection tail, never a test split): a map of the keyframes outside the tail
-(and more than two spacings from it in its own sequence) refines NeuroLoc's poses of the tail
-frames, and the scales make the 95 % ellipsoids of the position and of the rotation hold 95 % of
-those frames. The map written is then built from all keyframes.
+Stages, each in its own module: keyframes by pose spacing (keyframes.py; the spacing follows the
+scene, scale.py), local features (features.py), pairs of keyframes near in pose, matched and
+triangulated from their known poses (triangulate.py).
+
+The map measures itself on training frames it does not hold (never a test split):
+- NeuroLoc's error on the held-out tail of each training sequence (the frames model selection held
+  out of training) sets how far a refined pose may correct NeuroLoc's on ordinary evidence.
+- The covariance is calibrated on frames refined against a map without them and without their own
+  sequence's keyframes within two spacings: the tail first, and when the tail refines fewer than
+  FEW_CALIBRATION_FRAMES frames (a short capture, or a single pass whose tail covers ground nothing
+  else does) also `folds` contiguous blocks of each training sequence in turn (k-fold). The scales
+  make the 95 % ellipsoids of the position and of the rotation hold 95 % of those frames.
+- `feature: auto` measures each local feature (ORB, SIFT) on those calibration frames and keeps the
+  one that refines most of them (then the lower median error), among those whose extraction of a
+  live image fits FEATURE_BUDGET_MS.
+The map written is then built from all keyframes with the chosen feature.
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import statistics
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,41 +34,50 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from msg_adapters.camera import PinholeCamera, camera_difference
-from msg_adapters.pose import rotation_error_vectors
+from msg_adapters.camera import Distortion, PinholeCamera, camera_difference, undistort_points
+from msg_adapters.pose import rotation_error_deg, rotation_error_vectors
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.modelfile.contract import file_sha256
 from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.modelfile.site_map import SiteMap
-from neuroloc_ros.sitemap.features import NORMS, LocalFeatures, make_extractor, to_grey
+from neuroloc_ros.sitemap.features import EXTRACTORS, NORMS, LocalFeatures, extract_features, make_extractor
 from neuroloc_ros.sitemap.geometry import optical_axes
 from neuroloc_ros.sitemap.keyframes import axis_angles_deg, select_keyframes
-from neuroloc_ros.sitemap.localize import Refiner
+from neuroloc_ros.sitemap.localize import RefineOptions, Refiner
 from neuroloc_ros.sitemap.pipeline import MAX_CAMERA_DIFFERENCE
+from neuroloc_ros.sitemap.scale import MapScale, keyframe_spacing, scale_of
 from neuroloc_ros.sitemap.thumbnails import thumbnail
 from neuroloc_ros.sitemap.triangulate import Points, TriangulationOptions, triangulate_keyframes
 
-__all__ = ["MapOptions", "build_site_map"]
+__all__ = ["AUTO", "MapOptions", "build_site_map"]
 
 log = logging.getLogger(__name__)
 
+AUTO = "auto"
 CHI2_3DOF_95 = 7.8147
 MAX_CALIBRATION_FRAMES = 80
 MIN_CALIBRATION_FRAMES = 10
 FEW_CALIBRATION_FRAMES = 40
+FEATURE_BUDGET_MS = 100.0
+"""A feature whose extraction of a live image takes longer (median, at the working resolution)
+is not chosen by `auto` while another fits."""
+
+Prior = tuple[NDArray[np.float64], NDArray[np.float64]]
 
 
 @dataclass(frozen=True)
 class MapOptions:
     """How a map is built (`neuroloc map build` flags)."""
 
-    feature: str = "orb"
+    feature: str = AUTO
     max_features: int = 2000
-    spacing_m: float = 0.10
+    spacing_m: float = 0.0
+    """0: the scene's own (scale.keyframe_spacing)."""
     spacing_deg: float = 8.0
     max_keyframes: int = 1000
     holdout: float = 0.1
+    folds: int = 5
     triangulation: TriangulationOptions = field(default_factory=TriangulationOptions)
 
 
@@ -82,12 +102,15 @@ def _check_camera(dataset: PoseDataset, localizer: Localizer) -> PinholeCamera:
 
 @dataclass(frozen=True)
 class _Keyframes:
-    """The keyframes of one build: their frame indices, features, thumbnails, and what they map for."""
+    """The keyframes of one build with one feature: frame indices, features, thumbnails, depths."""
 
     dataset: PoseDataset
     localizer: Localizer
     camera: PinholeCamera
+    distortion: Distortion
     options: MapOptions
+    feature: str
+    spacing: float
     model_sha256: str
     frames_K: NDArray[np.int64]
     features: list[LocalFeatures]
@@ -103,16 +126,22 @@ class _Keyframes:
             positions_K3=self.dataset.positions()[frames],
             orientations_K4=self.dataset.orientations()[frames],
             k=self.camera.matrix(),
-            norm=NORMS[self.options.feature],
+            norm=NORMS[self.feature],
             options=self.options.triangulation,
             progress=bar.update,
             depths=None if self.depths is None else [self.depths[i] for i in subset.tolist()],
+            degrees_per_unit=6.0 / self.spacing,
         )
         bar.close()
         return points
 
     def site_map(
-        self, subset: NDArray[np.int64], points: Points, calibration: dict[str, float], build: dict[str, Any]
+        self,
+        subset: NDArray[np.int64],
+        points: Points,
+        calibration: dict[str, float],
+        build: dict[str, Any],
+        scale: MapScale,
     ) -> SiteMap:
         """The map of the keyframes `subset` and their points."""
         frames = self.frames_K[subset]
@@ -120,7 +149,7 @@ class _Keyframes:
         return SiteMap(
             model_sha256=self.model_sha256,
             camera=self.camera,
-            feature=self.options.feature,
+            feature=self.feature,
             max_features=self.options.max_features,
             arrays={
                 "keyframe_position_K3": positions.astype(np.float64),
@@ -134,68 +163,27 @@ class _Keyframes:
             },
             calibration=calibration,
             build=build,
+            scale=scale.to_dict(),
+            distortion=self.distortion,
         )
-
-
-def _calibrate(
-    refiner: Refiner,
-    dataset: PoseDataset,
-    frames: Sequence[int],
-    localizer: Localizer,
-    progress: bool,
-) -> dict[str, float]:
-    """Covariance scales from the tail frames, and what the tail says of the refinement."""
-    d2_position, d2_rotation, errors = [], [], []
-    bar = _bar(len(frames), "calibrating on the training tail", progress)
-    for i in frames:
-        rgb = dataset.load_image(i)
-        prior = localizer.predict(rgb)
-        result = refiner.refine(rgb, prior.position[0], prior.orientation_wxyz[0])
-        bar.update(1)
-        if not result.refined or result.covariance_66 is None:
-            continue
-        assert result.position is not None
-        assert result.orientation_wxyz is not None
-        e_pos = result.position - dataset.frames[i].position
-        e_rot = rotation_error_vectors(dataset.frames[i].orientation_wxyz, result.orientation_wxyz)
-        cov = result.covariance_66
-        d2_position.append(float(e_pos @ np.linalg.solve(cov[:3, :3], e_pos)))
-        d2_rotation.append(float(e_rot @ np.linalg.solve(cov[3:, 3:], e_rot)))
-        errors.append(float(np.linalg.norm(e_pos)))
-    bar.close()
-    refined = len(errors)
-    summary = {"frames": float(len(frames)), "refined": float(refined)}
-    if MIN_CALIBRATION_FRAMES <= refined < FEW_CALIBRATION_FRAMES:
-        log.warning(
-            "site map: the covariance is calibrated on %d tail frames only (its 95 %% quantile is then "
-            "close to their maximum); a longer tail (--calibration-tail) calibrates it better",
-            refined,
-        )
-    if refined < MIN_CALIBRATION_FRAMES:
-        log.warning(
-            "site map: only %d of %d tail frames refined; the covariance stays uncalibrated",
-            refined,
-            len(frames),
-        )
-        return {**summary, "position_scale": 1.0, "rotation_scale": 1.0}
-    return {
-        **summary,
-        "position_scale": float(np.quantile(d2_position, 0.95) / CHI2_3DOF_95),
-        "rotation_scale": float(np.quantile(d2_rotation, 0.95) / CHI2_3DOF_95),
-        "tail_median_position_m": float(np.median(errors)),
-    }
 
 
 def _features(
-    dataset: PoseDataset, frames: NDArray[np.int64], options: MapOptions, progress: bool
+    dataset: PoseDataset,
+    frames: NDArray[np.int64],
+    feature: str,
+    options: MapOptions,
+    lens: tuple[PinholeCamera, Distortion],
+    *,
+    progress: bool,
 ) -> tuple[list[LocalFeatures], NDArray[np.float32], list[NDArray[np.float32] | None] | None]:
-    """Each keyframe's local features, thumbnail and (where the dataset has depth) keypoint depths."""
-    extractor = make_extractor(options.feature, options.max_features)
+    """Each keyframe's local features (keypoints undistorted), thumbnail and keypoint depths (if any)."""
+    extractor = make_extractor(feature, options.max_features)
     features, thumbs, depths = [], [], []
-    bar = _bar(len(frames), f"{options.feature} features", progress)
+    bar = _bar(len(frames), f"{feature} features", progress)
     for i in frames.tolist():
         rgb = dataset.load_image(i)
-        found = extractor.extract(to_grey(rgb))
+        found = extract_features(extractor, rgb)
         features.append(found)
         thumbs.append(thumbnail(rgb))
         depth = dataset.load_depth(i)
@@ -204,6 +192,9 @@ def _features(
             depths.append(depth[rows.clip(0, depth.shape[0] - 1), cols.clip(0, depth.shape[1] - 1)])
         else:
             depths.append(None)
+        if lens[1].model != "none":
+            ideal = undistort_points(found.keypoints_N2.astype(np.float64), *lens).astype(np.float32)
+            features[-1] = LocalFeatures(ideal, found.descriptors_ND)
         bar.update(1)
     bar.close()
     any_depth = any(d is not None for d in depths)
@@ -211,28 +202,243 @@ def _features(
 
 
 def _away_from(
-    frames: NDArray[np.int64], tail: list[int], dataset: PoseDataset, options: MapOptions
+    frames: NDArray[np.int64], held: list[int], dataset: PoseDataset, spacing: float, options: MapOptions
 ) -> NDArray[np.int64]:
-    """Keyframes (indices into `frames`) neither in the tail nor within two spacings of a tail frame.
+    """Keyframes (indices into `frames`) neither held out nor near a held-out frame of their sequence.
 
-    A tail frame then meets the calibration map as a new pass would: the keyframes of its own
-    sequence right before it are left out, those of other passes stay.
+    Near: within two spacings; a held-out frame then meets the map as a new pass would.
     """
     positions, axes = dataset.positions(), optical_axes(dataset.orientations())
     keep = []
     for i, frame in enumerate(frames.tolist()):
-        if frame in tail:
+        if frame in held:
             continue
-        near = np.linalg.norm(positions[tail] - positions[frame], axis=1) < 2 * options.spacing_m
-        turned = axis_angles_deg(axes[tail], axes[frame]) < 2 * options.spacing_deg
-        same = np.array([dataset.frames[t].sequence == dataset.frames[frame].sequence for t in tail])
+        near = np.linalg.norm(positions[held] - positions[frame], axis=1) < 2 * spacing
+        turned = axis_angles_deg(axes[held], axes[frame]) < 2 * options.spacing_deg
+        same = np.array([dataset.frames[t].sequence == dataset.frames[frame].sequence for t in held])
         if not np.any(near & turned & same):
             keep.append(i)
     return np.asarray(keep, dtype=np.int64)
 
 
+def _folds(dataset: PoseDataset, head: list[int], folds: int) -> list[list[int]]:
+    """`folds` groups of the head frames: the same contiguous share of every sequence in each."""
+    groups: list[list[int]] = [[] for _ in range(folds)]
+    for sequence in dataset.sequences():
+        members = [i for i in head if dataset.frames[i].sequence == sequence]
+        for n, i in enumerate(members):
+            groups[n * folds // max(len(members), 1)].append(i)
+    return [g for g in groups if g]
+
+
+def _spread(frames: list[int], count: int) -> list[int]:
+    """At most `count` of `frames`, evenly spread."""
+    if len(frames) <= count:
+        return list(frames)
+    picks = np.linspace(0, len(frames) - 1, count).round().astype(int)
+    return sorted({frames[i] for i in picks.tolist()})
+
+
+@dataclass
+class _Calibration:
+    """The calibration frames of one feature: per refined frame d^2 of position / rotation and error."""
+
+    frames: int = 0
+    tail_frames: int = 0
+    fold_frames: int = 0
+    d2_position: list[float] = field(default_factory=list)
+    d2_rotation: list[float] = field(default_factory=list)
+    errors: list[float] = field(default_factory=list)
+
+    @property
+    def refined(self) -> int:
+        return len(self.errors)
+
+    def summary(self) -> dict[str, float]:
+        """The header's `calibration`: counts, scales (1 when nothing refined), median error."""
+        out = {
+            "frames": float(self.frames),
+            "refined": float(self.refined),
+            "tail_frames": float(self.tail_frames),
+            "fold_frames": float(self.fold_frames),
+        }
+        if self.refined == 0:
+            return {**out, "position_scale": 1.0, "rotation_scale": 1.0}
+        return {
+            **out,
+            "position_scale": max(float(np.quantile(self.d2_position, 0.95) / CHI2_3DOF_95), 1e-12),
+            "rotation_scale": max(float(np.quantile(self.d2_rotation, 0.95) / CHI2_3DOF_95), 1e-12),
+            "median_position": float(np.median(self.errors)),
+        }
+
+
+class _Build:
+    """One build: the dataset, the model, NeuroLoc's priors (computed once), the keyframes."""
+
+    def __init__(self, dataset: PoseDataset, model: Path, options: MapOptions, progress: bool) -> None:
+        self.dataset, self.model, self.options, self.progress = dataset, model, options, progress
+        self.localizer = Localizer(model)
+        self.camera = _check_camera(dataset, self.localizer)
+        self.distortion = dataset.distortion()
+        self.spacing = options.spacing_m or keyframe_spacing(
+            dataset.positions(), [f.sequence for f in dataset.frames]
+        )
+        self.frames = select_keyframes(
+            dataset.positions(),
+            dataset.orientations(),
+            spacing_m=self.spacing,
+            spacing_deg=options.spacing_deg,
+            max_keyframes=options.max_keyframes,
+        )
+        if len(self.frames) < 2:
+            raise NeuroLocError(
+                f"{dataset.root}: the frames' poses give {len(self.frames)} keyframe; a map needs two or more"
+            )
+        self.head, self.tail = dataset.tail_split(options.holdout)
+        self._priors: dict[int, Prior] = {}
+        self.sha256 = file_sha256(model)
+
+    def prior(self, i: int) -> Prior:
+        """NeuroLoc's pose of frame i (computed once per build)."""
+        if i not in self._priors:
+            found = self.localizer.predict(self.dataset.load_image(i))
+            self._priors[i] = (found.position[0], found.orientation_wxyz[0])
+        return self._priors[i]
+
+    def neuroloc_errors(self) -> tuple[list[float], list[float]]:
+        """NeuroLoc's position and rotation errors on the tail frames, which training held out."""
+        chosen = _spread(self.tail, MAX_CALIBRATION_FRAMES)
+        bar = _bar(len(chosen), "NeuroLoc on the training tail", self.progress)
+        positions, degrees = [], []
+        for i in chosen:
+            position, wxyz = self.prior(i)
+            frame = self.dataset.frames[i]
+            positions.append(float(np.linalg.norm(position - frame.position)))
+            degrees.append(float(rotation_error_deg(frame.orientation_wxyz, wxyz)))
+            bar.update(1)
+        bar.close()
+        return positions, degrees
+
+    def keyframes(self, feature: str) -> _Keyframes:
+        """The keyframes' features with `feature`."""
+        features, thumbs, depths = _features(
+            self.dataset,
+            self.frames,
+            feature,
+            self.options,
+            (self.camera, self.distortion),
+            progress=self.progress,
+        )
+        return _Keyframes(
+            self.dataset,
+            self.localizer,
+            self.camera,
+            self.distortion,
+            self.options,
+            feature,
+            self.spacing,
+            self.sha256,
+            self.frames,
+            features,
+            thumbs,
+            depths,
+        )
+
+    def calibrate(self, keyframes: _Keyframes, scale: MapScale) -> _Calibration:
+        """Refine held-out training frames against maps without them: the tail, then folds if few refine."""
+        calibration = _Calibration()
+        tail = _spread(self.tail, MAX_CALIBRATION_FRAMES)
+        calibration.tail_frames = self._refine_held(
+            keyframes, scale, (self.tail, tail), calibration, desc="tail"
+        )
+        if calibration.refined < FEW_CALIBRATION_FRAMES and self.options.folds >= 2:
+            groups = _folds(self.dataset, self.head, self.options.folds)
+            budget = max(MAX_CALIBRATION_FRAMES - len(tail), len(groups))
+            for n, group in enumerate(groups):
+                chosen = _spread(group, max(budget // len(groups), 1))
+                desc = f"fold {n + 1}/{len(groups)}"
+                calibration.fold_frames += self._refine_held(
+                    keyframes, scale, (group, chosen), calibration, desc=desc
+                )
+        return calibration
+
+    def _refine_held(
+        self,
+        keyframes: _Keyframes,
+        scale: MapScale,
+        frames: tuple[list[int], list[int]],
+        calibration: _Calibration,
+        *,
+        desc: str,
+    ) -> int:
+        """Refine the chosen frames against a map without the held ones (`frames`); returns how many."""
+        held, chosen = frames
+        subset = _away_from(self.frames, held, self.dataset, self.spacing, self.options)
+        if len(subset) < 2 or not chosen:
+            return 0
+        points = keyframes.triangulate(subset, self.progress, f"triangulating ({desc} calibration map)")
+        if len(points) == 0:
+            return 0
+        refiner = Refiner(keyframes.site_map(subset, points, {}, {}, scale), RefineOptions())
+        bar = _bar(len(chosen), f"calibrating on the {desc} frames", self.progress)
+        for i in chosen:
+            rgb = self.dataset.load_image(i)
+            position, wxyz = self.prior(i)
+            result = refiner.refine(rgb, position, wxyz)
+            bar.update(1)
+            calibration.frames += 1
+            if not result.refined or result.covariance_66 is None:
+                continue
+            assert result.position is not None
+            assert result.orientation_wxyz is not None
+            truth = self.dataset.frames[i]
+            e_pos = result.position - truth.position
+            e_rot = rotation_error_vectors(truth.orientation_wxyz, result.orientation_wxyz)
+            cov = result.covariance_66
+            calibration.d2_position.append(float(e_pos @ np.linalg.solve(cov[:3, :3], e_pos)))
+            calibration.d2_rotation.append(float(e_rot @ np.linalg.solve(cov[3:, 3:], e_rot)))
+            calibration.errors.append(float(np.linalg.norm(e_pos)))
+        bar.close()
+        return len(chosen)
+
+    def extraction_ms(self, feature: str, frames: list[int]) -> float:
+        """The median time to extract a live image's features (the refinement's count) with `feature`."""
+        extractor = make_extractor(feature, min(RefineOptions().query_features, self.options.max_features))
+        times = []
+        for i in frames:
+            rgb = self.dataset.load_image(i)
+            started = time.perf_counter()
+            extract_features(extractor, rgb)
+            times.append((time.perf_counter() - started) * 1e3)
+        return statistics.median(times)
+
+
+def _choose(measured: dict[str, dict[str, float]]) -> str:
+    """The feature that refines the most calibration frames (then the lower median error) in budget."""
+    within = [name for name, m in measured.items() if m["extract_ms"] <= FEATURE_BUDGET_MS] or list(measured)
+
+    def rank(name: str) -> tuple[float, float]:
+        m = measured[name]
+        return (-m["refined"], m.get("median_position", math.inf))
+
+    return min(within, key=rank)
+
+
+def _figures(name: str, m: dict[str, float]) -> str:
+    median = f", median error {m['median_position']:.3g}" if "median_position" in m else ""
+    return (
+        f"{name} refined {m['refined']:.0f} of {m['frames']:.0f} calibration frames{median}, "
+        f"{m['extract_ms']:.0f} ms a frame"
+    )
+
+
 def build_site_map(
-    dataset: PoseDataset, model: Path, options: MapOptions | None = None, *, progress: bool = True
+    dataset: PoseDataset,
+    model: Path,
+    options: MapOptions | None = None,
+    *,
+    progress: bool = True,
+    report: Callable[[str], None] | None = None,
 ) -> SiteMap:
     """The site map of a training set for the model file `model` (its sha256 goes into the map)."""
     options = options or MapOptions()
@@ -241,46 +447,49 @@ def build_site_map(
         raise NeuroLocError(
             f"{dataset.root}: {len(dataset)} frame; a site map triangulates between two or more"
         )
-    localizer = Localizer(model)
-    camera = _check_camera(dataset, localizer)
-    frames = select_keyframes(
-        dataset.positions(),
-        dataset.orientations(),
-        spacing_m=options.spacing_m,
-        spacing_deg=options.spacing_deg,
-        max_keyframes=options.max_keyframes,
-    )
-    if len(frames) < 2:
-        raise NeuroLocError(
-            f"{dataset.root}: the frames' poses give {len(frames)} keyframe; a map needs two or more"
+    if options.feature != AUTO and options.feature not in EXTRACTORS:
+        raise NeuroLocError(f"map build: unknown feature {options.feature!r} (auto, {', '.join(EXTRACTORS)})")
+    build = _Build(dataset, model, options, progress)
+    positions = dataset.positions()
+    neuroloc = build.neuroloc_errors()
+    prior_scale = scale_of(positions, np.zeros((0, 3)), build.spacing, neuroloc, [])
+    names = list(EXTRACTORS) if options.feature == AUTO else [options.feature]
+    measured: dict[str, dict[str, float]] = {}
+    calibrations: dict[str, _Calibration] = {}
+    keyframes: dict[str, _Keyframes] = {}
+    for name in names:
+        keyframes[name] = build.keyframes(name)
+        calibrations[name] = build.calibrate(keyframes[name], prior_scale)
+        timing = _spread(build.tail + build.head, 5)
+        measured[name] = {**calibrations[name].summary(), "extract_ms": build.extraction_ms(name, timing)}
+    chosen = _choose(measured)
+    calibration = calibrations[chosen]
+    summary = calibration.summary()
+    if calibration.refined < MIN_CALIBRATION_FRAMES:
+        log.warning(
+            "site map: the covariance is calibrated on %d of %d held-out training frames (%s)",
+            calibration.refined,
+            calibration.frames,
+            "the 95 % quantile is then close to their maximum" if calibration.refined else "scales stay 1",
         )
-    features, thumbs, depths = _features(dataset, frames, options, progress)
-    keyframes = _Keyframes(
-        dataset, localizer, camera, options, file_sha256(model), frames, features, thumbs, depths
-    )
-    _, tail = dataset.tail_split(options.holdout)
-    head = _away_from(frames, tail, dataset, options)
-    calibration: dict[str, float] = {"position_scale": 1.0, "rotation_scale": 1.0}
-    if len(head) >= 2:
-        head_points = keyframes.triangulate(head, progress, "triangulating (calibration map)")
-        if len(head_points):
-            head_map = keyframes.site_map(head, head_points, calibration, {})
-            spread = np.linspace(0, len(tail) - 1, min(len(tail), MAX_CALIBRATION_FRAMES)).round().astype(int)
-            chosen = sorted({tail[i] for i in spread.tolist()})
-            calibration = _calibrate(Refiner(head_map), dataset, chosen, localizer, progress)
-    everything = np.arange(len(frames))
-    points = keyframes.triangulate(everything, progress, "triangulating")
+    if report is not None and len(names) > 1:
+        figures = "; ".join(_figures(n, m) for n, m in measured.items())
+        report(f"feature auto: {figures}: {chosen}")
+    everything = np.arange(len(build.frames))
+    points = keyframes[chosen].triangulate(everything, progress, "triangulating")
     if len(points) == 0:
         raise NeuroLocError(
             f"{dataset.root}: no 3D point could be triangulated between its keyframes (too few matches)"
         )
-    build = {
+    scale = scale_of(positions, points.xyz_P3, build.spacing, neuroloc, calibration.errors)
+    info = {
         "dataset": dataset.name,
         "root": str(dataset.root),
         "frames": len(dataset),
-        "keyframes": len(frames),
+        "keyframes": len(build.frames),
         "model": str(model),
         "options": asdict(options),
+        "feature_selection": {"chosen": chosen, "measured": measured},
         "seconds": round(time.monotonic() - started, 1),
     }
-    return keyframes.site_map(everything, points, calibration, build)
+    return keyframes[chosen].site_map(everything, points, summary, info, scale)

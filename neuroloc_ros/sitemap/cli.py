@@ -13,6 +13,7 @@ from neuroloc_ros.data import add_dataset_arguments
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `neuroloc map`."""
+    from neuroloc_ros.sitemap.build import AUTO
     from neuroloc_ros.sitemap.features import EXTRACTORS
 
     parser = subparsers.add_parser(
@@ -35,10 +36,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build.add_argument(
         "-o", "--output", type=Path, metavar="SITE.map", help="default: MODEL with suffix .map"
     )
-    build.add_argument("--feature", choices=EXTRACTORS, default="orb", help="local feature (%(default)s)")
+    build.add_argument(
+        "--feature",
+        choices=(AUTO, *EXTRACTORS),
+        default=AUTO,
+        help="local feature; auto measures each on the calibration frames and keeps the best (%(default)s)",
+    )
     build.add_argument("--max-features", type=int, default=2000, metavar="N", help="per image (%(default)s)")
     build.add_argument(
-        "--spacing-m", type=positive_float, default=0.10, help="keyframe spacing in position (%(default)s m)"
+        "--spacing-m",
+        type=positive_float,
+        default=None,
+        help="keyframe spacing in position, in the poses' units (default: the scene's, min(camera extent "
+        "/ 25, 2.5 x the median step between frames))",
     )
     build.add_argument(
         "--spacing-deg", type=positive_float, default=8.0, help="keyframe spacing in angle (%(default)s deg)"
@@ -49,6 +59,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=positive_float,
         default=0.1,
         help="tail of each training sequence that calibrates the covariance (%(default)s)",
+    )
+    build.add_argument(
+        "--folds",
+        type=int,
+        default=5,
+        metavar="K",
+        help="when the tail refines fewer than 40 frames, also calibrate on K contiguous blocks of "
+        "each training sequence against maps without them (%(default)s; 0 or 1: the tail only)",
     )
     build.add_argument("--quiet", action="store_true", help="no progress bars")
     build.set_defaults(func=_cmd_build)
@@ -66,6 +84,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
     if args.max_features < 16 or args.max_keyframes < 2:
         raise NeuroLocError("map build: --max-features must be at least 16 and --max-keyframes at least 2")
+    if not 0 <= args.folds <= 50:
+        raise NeuroLocError(f"map build: --folds {args.folds} must be between 0 and 50")
     if not 0.0 < args.calibration_tail < 1.0:
         raise NeuroLocError(f"map build: --calibration-tail {args.calibration_tail} must be between 0 and 1")
     started = time.monotonic()
@@ -73,20 +93,25 @@ def _cmd_build(args: argparse.Namespace) -> int:
     options = MapOptions(
         feature=args.feature,
         max_features=args.max_features,
-        spacing_m=args.spacing_m,
+        spacing_m=args.spacing_m or 0.0,
         spacing_deg=args.spacing_deg,
         max_keyframes=args.max_keyframes,
         holdout=args.calibration_tail,
+        folds=args.folds,
     )
-    site_map = build_site_map(dataset, args.model, options, progress=not args.quiet)
+    site_map = build_site_map(dataset, args.model, options, progress=not args.quiet, report=print)
     out = write_site_map(site_map, args.output or default_map_path(args.model))
-    cal = site_map.calibration
+    cal, scale = site_map.calibration, site_map.scale
     print(
         f"wrote {out}: {site_map.keyframes} keyframes, {site_map.points} points, "
-        f"{out.stat().st_size / 1e6:.1f} MB, built in {time.monotonic() - started:.0f} s; covariance "
-        f"calibrated on {cal.get('refined', 0):.0f} of {cal.get('frames', 0):.0f} tail frames "
-        f"(scales {cal.get('position_scale', 1.0):.2f} position, "
-        f"{cal.get('rotation_scale', 1.0):.2f} rotation)"
+        f"{out.stat().st_size / 1e6:.1f} MB, built in {time.monotonic() - started:.0f} s with "
+        f"{site_map.feature}; "
+        f"covariance calibrated on {cal.get('refined', 0):.0f} refined of {cal.get('frames', 0):.0f} "
+        f"held-out training frames ({cal.get('tail_frames', 0):.0f} of the tail, "
+        f"{cal.get('fold_frames', 0):.0f} in folds; scales {cal.get('position_scale', 1.0):.3g} position, "
+        f"{cal.get('rotation_scale', 1.0):.3g} rotation); scale: camera extent {scale['camera_extent']:.3g}, "
+        f"keyframe spacing {scale['spacing']:.3g}, NeuroLoc p90 {scale['neuroloc_p90']:.3g} / "
+        f"{scale['neuroloc_p90_deg']:.1f} deg on {scale['neuroloc_frames']:.0f} tail frames"
     )
     return 0
 

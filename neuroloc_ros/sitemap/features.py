@@ -17,11 +17,24 @@ from numpy.typing import NDArray
 
 from neuroloc_ros.modelfile.site_map import DESCRIPTOR_BYTES
 
-__all__ = ["EXTRACTORS", "NORMS", "Extractor", "LocalFeatures", "make_extractor", "to_grey"]
+__all__ = [
+    "EXTRACTORS",
+    "NORMS",
+    "WORKING_LONG_SIDE",
+    "Extractor",
+    "LocalFeatures",
+    "extract_features",
+    "make_extractor",
+    "to_grey",
+]
 
 EXTRACTORS = tuple(DESCRIPTOR_BYTES)
 NORMS = {"orb": cv2.NORM_HAMMING, "sift": cv2.NORM_L2}
 """The cv2 norm each feature's descriptors are matched by."""
+WORKING_LONG_SIDE = 1024
+"""Features are extracted at most at this long side (a larger image is resized first, keypoints
+scaled back to its pixels): a 2448 x 2048 capture costs what a 1024 x 857 one does, in build and
+refinement alike."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +102,20 @@ class OrbExtractor:
         """ORB keypoints and their 32-byte binary descriptors."""
         keypoints, descriptors = self._orb.detectAndCompute(grey, None)
         return _features(keypoints, descriptors, DESCRIPTOR_BYTES["orb"])
+
+
+def extract_features(extractor: Extractor, rgb: NDArray[np.uint8]) -> LocalFeatures:
+    """The features of an RGB or grey image at the working resolution, keypoints in its own pixels."""
+    grey = to_grey(rgb)
+    side = max(grey.shape[:2])
+    if side <= WORKING_LONG_SIDE:
+        return extractor.extract(grey)
+    factor = WORKING_LONG_SIDE / side
+    size = (max(1, round(grey.shape[1] * factor)), max(1, round(grey.shape[0] * factor)))
+    small = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+    found = extractor.extract(small)
+    scale = np.array([grey.shape[1] / size[0], grey.shape[0] / size[1]], dtype=np.float32)
+    return LocalFeatures((found.keypoints_N2 + 0.5) * scale - 0.5, found.descriptors_ND)
 
 
 def make_extractor(name: str, max_features: int) -> Extractor:

@@ -1,7 +1,9 @@
 """Which training frames become keyframes, and which keyframes see the same place (pairs stage).
 
-Distances between camera poses mix metres and degrees the same way everywhere here: one metre of
-position counts as much as `DEGREES_PER_METRE` degrees between the optical axes.
+Distances between camera poses mix position and degrees the same way everywhere here: one unit of
+position counts as much as `degrees_per_unit` degrees between the optical axes (the map's own,
+6 degrees per keyframe spacing, `scale.py`; DEGREES_PER_METRE for the indoor room maps were
+sized for before they measured their scale).
 """
 
 from __future__ import annotations
@@ -28,10 +30,11 @@ def pose_cost(
     axes_N3: NDArray[np.float64],
     position: NDArray[np.float64],
     axis: NDArray[np.float64],
+    degrees_per_unit: float = DEGREES_PER_METRE,
 ) -> NDArray[np.float64]:
-    """How far (in metres-equivalent) each pose is from one: distance + axis angle / DEGREES_PER_METRE."""
+    """How far (in position units) each pose is from one: distance + axis angle / degrees_per_unit."""
     distance = np.linalg.norm(positions_N3 - position, axis=1)
-    return distance + axis_angles_deg(axes_N3, axis) / DEGREES_PER_METRE
+    return distance + axis_angles_deg(axes_N3, axis) / degrees_per_unit
 
 
 def select_keyframes(
@@ -71,9 +74,10 @@ def nearest_keyframes(
     count: int,
     max_angle_deg: float,
     exclude: int | None = None,
+    degrees_per_unit: float = DEGREES_PER_METRE,
 ) -> NDArray[np.int64]:
     """The `count` keyframes nearest a pose by `pose_cost`, among those looking within `max_angle_deg`."""
-    cost = pose_cost(positions_K3, axes_K3, position, axis)
+    cost = pose_cost(positions_K3, axes_K3, position, axis, degrees_per_unit)
     cost[axis_angles_deg(axes_K3, axis) > max_angle_deg] = np.inf
     if exclude is not None:
         cost[exclude] = np.inf

@@ -1,36 +1,56 @@
 """Refinement (localize stage): NeuroLoc's pose picks keyframes, their 3D points and PnP make it exact.
 
-For one image and NeuroLoc's pose of it: the keyframes nearest that pose (and those nearest in the
-retrieval thumbnail) give the candidate 3D points; the image's local features are matched to them
+For one image and NeuroLoc's pose of it: the keyframes nearest that pose and those nearest in the
+retrieval thumbnail give the candidate 3D points; the image's local features are matched to them
 (ratio test), `cv2.solvePnPRansac` (USAC: P3P samples, MSAC scores) finds the inliers,
-`cv2.solvePnPRefineLM` refines on them (twice, re-collecting the inliers in between). The pose's
-covariance is the Gauss-Newton one of the reprojection residuals, sigma^2 (J^T J)^-1 with J over
-the world-frame position and rotation (the convention of the node's covariance: x y z in m^2,
-rotation about the map axes in rad^2), scaled by the map's calibration. Anything short of a
-verified pose is a fallback with its reason, never a half-refined pose: too few matches or inliers,
-a degenerate or non-finite solution, or a refined pose further from NeuroLoc's than the thresholds
-allow.
+`cv2.solvePnPRefineLM` refines on them (twice, re-collecting the inliers in between). When that
+fails (NeuroLoc lost: its keyframes show another part of the site), the keyframes nearest in
+appearance alone are tried. The pose's covariance is the Gauss-Newton one of the reprojection
+residuals, sigma^2 (J^T J)^-1 with J over the world-frame position and rotation (the convention of
+the node's covariance: x y z in m^2, rotation about the map axes in rad^2), scaled by the map's
+calibration.
+
+Evidence decides, in the map's own scale (`scale.py`): a pose within the map's correction limits of
+NeuroLoc's needs `min_inliers`; one further away needs overwhelming evidence (`strong_inliers`
+inliers spread over at least STRONG_SPREAD of the image), since NeuroLoc's pose is a prior that
+picks keyframes, not a leash. Anything short of a verified pose is a fallback with its reason,
+never a half-refined pose: too few matches or inliers, a degenerate or non-finite solution, or a
+pose far from NeuroLoc's on ordinary evidence.
 """
 
 from __future__ import annotations
 
+import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from msg_adapters.camera import PinholeCamera
+from msg_adapters.camera import PinholeCamera, same_aspect, scaled_camera, undistort_points
 from msg_adapters.pose import quat_to_matrix, rotation_error_deg
 from neuroloc_ros.modelfile.site_map import SiteMap
-from neuroloc_ros.sitemap.features import Extractor, LocalFeatures, make_extractor, to_grey
+from neuroloc_ros.sitemap.features import Extractor, LocalFeatures, extract_features, make_extractor
 from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, pose_from_rvec
 from neuroloc_ros.sitemap.keyframes import nearest_keyframes
 from neuroloc_ros.sitemap.matching import match_descriptors
+from neuroloc_ros.sitemap.scale import LEGACY, MapScale
 from neuroloc_ros.sitemap.thumbnails import thumbnail
 
-__all__ = ["FALLBACKS", "REFINED", "RefineOptions", "Refinement", "Refiner", "confidence_of"]
+__all__ = [
+    "FALLBACKS",
+    "REFINED",
+    "SOURCES",
+    "RefineOptions",
+    "Refinement",
+    "Refiner",
+    "confidence_of",
+    "image_spread",
+    "map_scale",
+]
+
+log = logging.getLogger(__name__)
 
 REFINED = "refined"
 FALLBACKS = ("wrong_size", "no_keyframes", "few_matches", "few_inliers", "degenerate", "far_from_neuroloc")
@@ -39,8 +59,11 @@ inliers, a degenerate or non-finite solution, a refined pose too far from NeuroL
 RANSAC_CONFIDENCE = 0.9999
 RANSAC_MAX_ITERATIONS = 1000
 RANSAC_SEED = 0
-CONFIDENCE_SIGMA_M = 0.05
-"""The calibrated position sigma at which a refined pose's confidence is 0.5."""
+SOURCES = ("neuroloc", "retrieval")
+"""Which keyframes held most of a refined pose's inliers: those near NeuroLoc's pose, or in appearance."""
+SPREAD_GRID = 8
+STRONG_SPREAD = 0.2
+"""Overwhelming evidence covers at least a fifth of an 8 x 8 grid over the image with inliers."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +80,12 @@ class RefineOptions:
     ratio: float = 0.85
     ransac_error_px: float = 6.0
     min_inliers: int = 30
-    max_correction_m: float = 1.5
-    max_correction_deg: float = 30.0
+    max_correction_m: float = 0.0
+    """0: the map's own limit (3x NeuroLoc's p90 error on unseen frames, scale.py)."""
+    max_correction_deg: float = 0.0
+    """0: the map's own limit."""
+    strong_inliers: int = 100
+    """Inliers (spread over STRONG_SPREAD of the image) that accept a pose beyond the limits; 0: never."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +102,14 @@ class Refinement:
     inliers: int = 0
     reprojection_px: float = math.nan
     keyframes: tuple[int, ...] = ()
+    source: str = ""
+    """One of SOURCES for a refined pose."""
+    spread: float = 0.0
+    """The share of an 8 x 8 grid over the image that holds inliers."""
+    beyond_prior: bool = False
+    """Accepted on overwhelming evidence although beyond the correction limits from NeuroLoc's pose."""
+    inlier_mask: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool), repr=False)
+    """Which of the matches are inliers (refined poses)."""
 
     @property
     def refined(self) -> bool:
@@ -82,10 +117,32 @@ class Refinement:
         return self.status == REFINED
 
 
-def confidence_of(covariance_66: NDArray[np.float64]) -> float:
-    """A refined pose's confidence in (0, 1): 1 / (1 + sigma / CONFIDENCE_SIGMA_M), sigma its RMS in m."""
+def confidence_of(covariance_66: NDArray[np.float64], half_sigma: float) -> float:
+    """A refined pose's confidence in (0, 1): 1 / (1 + sigma / half_sigma), sigma its position RMS.
+
+    `half_sigma` is the map's (MapScale.confidence_sigma): the confidence means the same in any scene.
+    """
     sigma = math.sqrt(max(float(np.trace(covariance_66[:3, :3])) / 3.0, 0.0))
-    return 1.0 / (1.0 + sigma / CONFIDENCE_SIGMA_M)
+    return 1.0 / (1.0 + sigma / half_sigma)
+
+
+def image_spread(uv_N2: NDArray[np.float64], width: int, height: int) -> float:
+    """The share of the cells of an 8 x 8 grid over a width x height image that hold a point."""
+    cells = np.floor(uv_N2 / np.array([width, height]) * SPREAD_GRID).astype(np.int64)
+    cells = cells[np.all((cells >= 0) & (cells < SPREAD_GRID), axis=1)]
+    return len(np.unique(cells[:, 0] * SPREAD_GRID + cells[:, 1])) / SPREAD_GRID**2
+
+
+def map_scale(site_map: SiteMap) -> MapScale:
+    """The scale a map measured; LEGACY (today's room-sized limits) with one line for maps without one."""
+    if not site_map.scale:
+        log.warning(
+            "site map of %d keyframes records no scale (built by an older release): judged by the "
+            "limits of a 5 m room; rebuild it with `neuroloc map build`",
+            site_map.keyframes,
+        )
+        return LEGACY
+    return MapScale.from_dict(site_map.scale)
 
 
 def _world_jacobian(
@@ -139,6 +196,7 @@ class Refiner:
     def __init__(self, site_map: SiteMap, options: RefineOptions | None = None) -> None:
         self.map = site_map
         self.options = options or RefineOptions()
+        self.scale = map_scale(site_map)
         self._extractors: dict[int, Extractor] = {}
         a = site_map.arrays
         self._positions = a["keyframe_position_K3"]
@@ -164,12 +222,12 @@ class Refiner:
 
     def features(self, rgb: NDArray[np.uint8]) -> LocalFeatures:
         """The image's local features (the expensive part; the node runs it beside the network)."""
-        return self.extractor.extract(to_grey(rgb))
+        return extract_features(self.extractor, rgb)
 
     def candidates(
         self, thumb: NDArray[np.float32], position: NDArray[np.float64], wxyz: NDArray[np.float64]
-    ) -> NDArray[np.int64]:
-        """Keyframes near NeuroLoc's pose, then those nearest the image's thumbnail, without repeats."""
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Keyframes near NeuroLoc's pose, and all keyframes ordered by the image's thumbnail."""
         o = self.options
         axis = optical_axes(wxyz[None])[0]
         near = nearest_keyframes(
@@ -179,16 +237,28 @@ class Refiner:
             axis,
             count=o.candidates,
             max_angle_deg=o.max_candidate_angle_deg,
+            degrees_per_unit=self.scale.degrees_per_unit,
         )
-        if o.retrieval_candidates <= 0:
-            return near
-        similar = np.argsort(-(self._thumbnails @ thumb), kind="stable")[: o.retrieval_candidates]
-        return np.asarray(list(dict.fromkeys([*near.tolist(), *similar.tolist()])), dtype=np.int64)
+        similar = np.argsort(-(self._thumbnails @ thumb), kind="stable")
+        return near, similar.astype(np.int64)
 
     def retrieve(self, thumb: NDArray[np.float32]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The retrieval baseline over the map: the pose of the keyframe nearest the image's thumbnail."""
         nearest = int(np.argmax(self._thumbnails @ thumb))
         return self._positions[nearest], self.map.arrays["keyframe_orientation_K4"][nearest]
+
+    def camera_for(self, rgb: NDArray[np.uint8], camera: PinholeCamera | None) -> PinholeCamera | None:
+        """The camera of `rgb`: `camera` (default the map's), scaled to the image's resolution.
+
+        An image of the camera's aspect at another resolution scales K; None for another aspect.
+        """
+        camera = camera or self.map.camera
+        height, width = rgb.shape[:2]
+        if (height, width) == (camera.height, camera.width):
+            return camera
+        if not same_aspect((width, height), (camera.width, camera.height)):
+            return None
+        return scaled_camera(camera, width, height)
 
     def refine(
         self,
@@ -202,20 +272,47 @@ class Refiner:
     ) -> Refinement:
         """Refine NeuroLoc's pose (position, w-first quaternion) of `rgb`; never raises on bad geometry.
 
-        `camera` is the live image's (default: the map's); an image of another size than the camera
-        falls back. `features` and `thumb` (its thumbnail) are computed here unless given.
+        `camera` is the live image's (default: the map's); an image of the same aspect at another
+        resolution scales its K, one of another aspect falls back. `features` and `thumb` (its
+        thumbnail) are computed here unless given.
         """
-        o, camera = self.options, camera or self.map.camera  # options read once: one frame, one setting
-        if rgb.shape[:2] != (camera.height, camera.width):
+        o = self.options  # read once: one frame, one setting
+        live = self.camera_for(rgb, camera)
+        if live is None:
+            expected = camera or self.map.camera
             return Refinement(
                 "wrong_size",
-                f"image {rgb.shape[1]}x{rgb.shape[0]} is not the camera's {camera.width}x{camera.height}",
+                f"image {rgb.shape[1]}x{rgb.shape[0]} is not of the camera's aspect "
+                f"({expected.width}x{expected.height})",
             )
-        keyframes = self.candidates(thumbnail(rgb) if thumb is None else thumb, position, wxyz)
-        if len(keyframes) == 0:
+        near, similar = self.candidates(thumbnail(rgb) if thumb is None else thumb, position, wxyz)
+        retrieved = similar[: max(o.retrieval_candidates, 0)]
+        pooled = np.asarray(list(dict.fromkeys([*near.tolist(), *retrieved.tolist()])), dtype=np.int64)
+        if len(pooled) == 0:
             return Refinement("no_keyframes", "no keyframe looks the way NeuroLoc's pose does")
-        points = np.unique(np.concatenate([self._points_of[i] for i in keyframes]))
         features = features if features is not None else self.features(rgb)
+        prior = (position, wxyz)
+        first = self._attempt((pooled, near), features, live, prior, o)
+        if first.refined or o.retrieval_candidates <= 0:
+            return first
+        # NeuroLoc may be lost: its keyframes show another part of the site. Appearance alone, twice as deep.
+        alone = similar[: 2 * o.retrieval_candidates]
+        if set(alone.tolist()) == set(pooled.tolist()):
+            return first
+        second = self._attempt((alone, np.zeros(0, np.int64)), features, live, prior, o)
+        return second if second.refined else first
+
+    def _attempt(
+        self,
+        candidates: tuple[NDArray[np.int64], NDArray[np.int64]],
+        features: LocalFeatures,
+        camera: PinholeCamera,
+        prior: tuple[NDArray[np.float64], NDArray[np.float64]],
+        o: RefineOptions,
+    ) -> Refinement:
+        """Match the image to the points of the candidate keyframes (all, NeuroLoc's) and verify the pose."""
+        keyframes, near = candidates
+        points = np.unique(np.concatenate([self._points_of[i] for i in keyframes]))
         kf = tuple(int(i) for i in keyframes)
         if len(points) < 2 or len(features) < 2:
             return Refinement(
@@ -235,14 +332,34 @@ class Refiner:
                 "few_matches", f"{matches} matches < {o.min_inliers}", matches=matches, keyframes=kf
             )
         xyz = self._xyz[points[pi]]
-        uv = features.keypoints_N2[qi].astype(np.float64)
-        return self._solve(xyz, uv, camera.matrix(), (position, wxyz), o, matches=matches, kf=kf)
+        uv = undistort_points(features.keypoints_N2[qi].astype(np.float64), camera, self.map.distortion)
+        result = self._solve(xyz, uv, camera, prior, o, matches=matches, kf=kf)
+        if not result.refined:
+            return result
+        return replace(result, source=self._source(points[pi][result.inlier_mask], keyframes, near))
+
+    def _source(
+        self, inlier_points: NDArray[np.int64], keyframes: NDArray[np.int64], near: NDArray[np.int64]
+    ) -> str:
+        """The source of the candidate keyframe that observes the most inlier points."""
+        a = self.map.arrays
+        seen = np.isin(a["observation_point_O"], inlier_points)
+        counts = np.bincount(a["observation_keyframe_O"][seen], minlength=self.map.keyframes)[keyframes]
+        best = int(keyframes[int(np.argmax(counts))])
+        return SOURCES[0] if best in set(near.tolist()) else SOURCES[1]
+
+    def _limits(self, o: RefineOptions) -> tuple[float, float]:
+        """The correction limits: the options' where set (> 0), else the map's."""
+        return (
+            o.max_correction_m if o.max_correction_m > 0 else self.scale.max_correction,
+            o.max_correction_deg if o.max_correction_deg > 0 else self.scale.max_correction_deg,
+        )
 
     def _solve(
         self,
         xyz: NDArray[np.float64],
         uv: NDArray[np.float64],
-        k: NDArray[np.float64],
+        camera: PinholeCamera,
         prior: tuple[NDArray[np.float64], NDArray[np.float64]],
         o: RefineOptions,
         *,
@@ -250,6 +367,7 @@ class Refiner:
         kf: tuple[int, ...],
     ) -> Refinement:
         prior_position, prior_wxyz = prior
+        k = camera.matrix()
 
         def fallback(status: str, reason: str, inliers: int = 0) -> Refinement:
             return Refinement(status, reason, matches=matches, inliers=inliers, keyframes=kf)
@@ -282,10 +400,15 @@ class Refiner:
             return fallback("degenerate", "PnP gave a pose behind its points", len(keep))
         moved = float(np.linalg.norm(position - prior_position))
         turned = float(rotation_error_deg(prior_wxyz, wxyz))
-        if moved > o.max_correction_m or turned > o.max_correction_deg:
+        limit_m, limit_deg = self._limits(o)
+        spread = image_spread(uv[keep], camera.width, camera.height)
+        beyond = moved > limit_m or turned > limit_deg
+        strong = 0 < o.strong_inliers <= len(keep) and spread >= STRONG_SPREAD
+        if beyond and not strong:
             return fallback(
                 "far_from_neuroloc",
-                f"refined pose {moved:.2f} m / {turned:.1f} deg from NeuroLoc's",
+                f"refined pose {moved:.3g} / {turned:.1f} deg from NeuroLoc's (limits {limit_m:.3g} / "
+                f"{limit_deg:.0f} deg) on {len(keep)} inliers over {spread:.0%} of the image",
                 len(keep),
             )
         residual = (cv2.projectPoints(xyz[keep], rvec, tvec, k, None)[0].reshape(-1, 2) - uv[keep]).reshape(
@@ -295,8 +418,22 @@ class Refiner:
         if covariance is None:
             return fallback("degenerate", "degenerate geometry (the PnP Jacobian is singular)", len(keep))
         rms = float(np.sqrt(np.mean(residual**2) * 2.0))
+        mask = np.zeros(len(uv), dtype=bool)
+        mask[keep] = True
         return Refinement(
-            REFINED, "", position, wxyz, covariance, confidence_of(covariance), matches, len(keep), rms, kf
+            REFINED,
+            "",
+            position,
+            wxyz,
+            covariance,
+            confidence_of(covariance, self.scale.confidence_sigma),
+            matches,
+            len(keep),
+            rms,
+            kf,
+            spread=spread,
+            beyond_prior=beyond,
+            inlier_mask=mask,
         )
 
     def _covariance(

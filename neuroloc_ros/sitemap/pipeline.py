@@ -22,7 +22,7 @@ from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.modelfile.localizer import Localizer, Prediction
 from neuroloc_ros.modelfile.reader import validation_variances
 from neuroloc_ros.modelfile.site_map import MAP_SUFFIX, SiteMap, read_site_map
-from neuroloc_ros.sitemap.localize import FALLBACKS, REFINED, Refinement, RefineOptions, Refiner
+from neuroloc_ros.sitemap.localize import FALLBACKS, REFINED, SOURCES, Refinement, RefineOptions, Refiner
 from neuroloc_ros.sitemap.thumbnails import thumbnail
 
 __all__ = [
@@ -177,12 +177,20 @@ def published(prediction: Prediction, refinement: Refinement, localizer: Localiz
 
 
 def refinement_columns(results: list[Refinement]) -> dict[str, NDArray[np.float64]]:
-    """Per-frame report columns of the refinement: refined (0/1), matches, inliers, reprojection."""
+    """Per-frame report columns of the refinement.
+
+    refined (0/1), matches, inliers, reprojection, the inliers' spread over the image, whether the
+    keyframes near in appearance found them (`from_retrieval`: 1, NeuroLoc's: 0, a fallback: NaN) and
+    whether the pose was accepted beyond the correction limits on overwhelming evidence.
+    """
     return {
         "refined": np.array([float(r.refined) for r in results]),
         "matches": np.array([float(r.matches) for r in results]),
         "inliers": np.array([float(r.inliers) for r in results]),
         "reprojection_px": np.array([r.reprojection_px for r in results]),
+        "inlier_spread": np.array([r.spread if r.refined else np.nan for r in results]),
+        "from_retrieval": np.array([float(r.source == SOURCES[1]) if r.refined else np.nan for r in results]),
+        "beyond_prior": np.array([float(r.beyond_prior) for r in results]),
     }
 
 
@@ -196,6 +204,8 @@ def refinement_summary(results: list[Refinement]) -> dict[str, Any]:
         "fallback": len(results) - len(refined),
         "refined_share": len(refined) / max(len(results), 1),
         "by_status": {k: v for k, v in counts.items() if v},
+        "by_source": {s: sum(r.source == s for r in refined) for s in SOURCES},
+        "beyond_prior": sum(r.beyond_prior for r in refined),
         "median_inliers": float(np.median([r.inliers for r in refined])) if refined else None,
         "median_reprojection_px": float(np.median([r.reprojection_px for r in refined])) if refined else None,
     }

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from neuroloc_ros.sitemap.features import LocalFeatures
 from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, project
-from neuroloc_ros.sitemap.keyframes import nearest_keyframes
+from neuroloc_ros.sitemap.keyframes import DEGREES_PER_METRE, nearest_keyframes
 from neuroloc_ros.sitemap.matching import match_descriptors
 
 __all__ = ["Points", "TriangulationOptions", "triangulate_keyframes"]
@@ -117,11 +117,13 @@ def triangulate_keyframes(
     options: TriangulationOptions,
     progress: Callable[[int], None] | None = None,
     depths: Sequence[NDArray[np.float32] | None] | None = None,
+    degrees_per_unit: float = DEGREES_PER_METRE,
 ) -> Points:
     """The tracks of all keyframes: matched pairwise with their pose neighbours, merged, checked.
 
     `depths` (per keyframe: each keypoint's depth in metres, NaN where unknown) adds the
-    back-projected points of keypoints that are in no track.
+    back-projected points of keypoints that are in no track. Pairs are chosen by `pose_cost` with
+    `degrees_per_unit` (the map's scale).
     """
     offsets = np.concatenate([[0], np.cumsum([len(f) for f in features])]).astype(np.int64)
     forest = _UnionFind(int(offsets[-1]))
@@ -138,6 +140,7 @@ def triangulate_keyframes(
             count=options.neighbours,
             max_angle_deg=options.max_pair_angle_deg,
             exclude=i,
+            degrees_per_unit=degrees_per_unit,
         )
         for j in (int(n) for n in near):
             if (min(i, j), max(i, j)) in done:
