@@ -59,9 +59,12 @@ CHI2_3DOF_95 = 7.8147
 MAX_CALIBRATION_FRAMES = 80
 MIN_CALIBRATION_FRAMES = 10
 FEW_CALIBRATION_FRAMES = 40
-FEATURE_BUDGET_MS = 100.0
-"""A feature whose extraction of a live image takes longer (median, at the working resolution)
-is not chosen by `auto` while another fits."""
+FEATURE_BUDGET_MS = 200.0
+"""A feature whose extraction of a live image takes longer (at the working resolution) is not chosen
+by `auto` while another fits: a refinement at 5 Hz beside the network. Timed as the fastest of
+TIMING_ROUNDS alternating rounds (each the median over a few training images), so that a busy
+machine at build time does not decide the feature."""
+TIMING_ROUNDS = 3
 
 Prior = tuple[NDArray[np.float64], NDArray[np.float64]]
 
@@ -401,16 +404,21 @@ class _Build:
         bar.close()
         return len(chosen)
 
-    def extraction_ms(self, feature: str, frames: list[int]) -> float:
-        """The median time to extract a live image's features (the refinement's count) with `feature`."""
-        extractor = make_extractor(feature, min(RefineOptions().query_features, self.options.max_features))
-        times = []
-        for i in frames:
-            rgb = self.dataset.load_image(i)
-            started = time.perf_counter()
-            extract_features(extractor, rgb)
-            times.append((time.perf_counter() - started) * 1e3)
-        return statistics.median(times)
+    def extraction_ms(self, features: list[str], frames: list[int]) -> dict[str, float]:
+        """Each feature's time to extract a live image's features (the refinement's count), in ms."""
+        count = min(RefineOptions().query_features, self.options.max_features)
+        extractors = {name: make_extractor(name, count) for name in features}
+        images = [self.dataset.load_image(i) for i in frames]
+        rounds: dict[str, list[float]] = {name: [] for name in features}
+        for _ in range(TIMING_ROUNDS):
+            for name, extractor in extractors.items():
+                times = []
+                for rgb in images:
+                    started = time.perf_counter()
+                    extract_features(extractor, rgb)
+                    times.append((time.perf_counter() - started) * 1e3)
+                rounds[name].append(statistics.median(times))
+        return {name: min(values) for name, values in rounds.items()}
 
 
 def _choose(measured: dict[str, dict[str, float]]) -> str:
@@ -460,8 +468,9 @@ def build_site_map(
     for name in names:
         keyframes[name] = build.keyframes(name)
         calibrations[name] = build.calibrate(keyframes[name], prior_scale)
-        timing = _spread(build.tail + build.head, 5)
-        measured[name] = {**calibrations[name].summary(), "extract_ms": build.extraction_ms(name, timing)}
+    timings = build.extraction_ms(names, _spread(build.tail + build.head, 5))
+    for name in names:
+        measured[name] = {**calibrations[name].summary(), "extract_ms": timings[name]}
     chosen = _choose(measured)
     calibration = calibrations[chosen]
     summary = calibration.summary()
