@@ -27,6 +27,7 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-pycolmap-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

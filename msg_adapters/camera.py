@@ -42,6 +42,8 @@ __all__ = [
 # Focal lengths a usable pinhole camera can have, as a share of the image's longer side: 0.05 is a
 # field of view of about 169 degrees, 100 one of about 0.6 degrees.
 FOCAL_RANGE = (0.05, 100.0)
+MAX_SIDE = 1 << 16
+"""The largest width or height a camera may have, in pixels (sensor_msgs' fields are uint32)."""
 
 
 class CameraInfoError(ValueError):
@@ -69,7 +71,10 @@ class PinholeCamera(NamedTuple):
     @classmethod
     def from_k(cls, k: Sequence[float] | NDArray[np.float64], width: int, height: int) -> PinholeCamera:
         """From a row-major 3 x 3 K (CameraInfo.k) and the image size; CameraInfoError if unusable."""
-        values = np.asarray(k, dtype=np.float64).reshape(-1)
+        try:
+            values = np.asarray(k, dtype=np.float64).reshape(-1)
+        except (OverflowError, TypeError, ValueError) as exc:  # 10**400, strings, ragged lists
+            raise CameraInfoError(f"K is not 9 finite numbers ({exc})") from None
         if values.size != 9:
             raise CameraInfoError(f"K has {values.size} numbers, not 9")
         fx, fy, cx, cy = (float(values[i]) for i in (0, 4, 2, 5))
@@ -79,6 +84,8 @@ class PinholeCamera(NamedTuple):
             raise CameraInfoError(f"focal lengths must be > 0, got fx {fx}, fy {fy}")
         if int(width) <= 0 or int(height) <= 0:
             raise CameraInfoError(f"image size {width}x{height} is empty")
+        if int(width) > MAX_SIDE or int(height) > MAX_SIDE:
+            raise CameraInfoError(f"image size {width}x{height} is larger than {MAX_SIDE} px on a side")
         side = max(int(width), int(height))
         low, high = (share * side for share in FOCAL_RANGE)
         if not (low <= fx <= high and low <= fy <= high):
@@ -100,11 +107,16 @@ class PinholeCamera(NamedTuple):
         """From the model file's metadata `camera` (the keys of this tuple)."""
         try:
             k = [values["fx"], 0.0, values["cx"], 0.0, values["fy"], values["cy"], 0.0, 0.0, 1.0]
-            return cls.from_k(k, int(values["width"]), int(values["height"]))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CameraInfoError(
-                f"camera {dict(values)!r} is not fx fy cx cy width height ({exc})"
-            ) from None
+            size = [values["width"], values["height"]]
+            if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in [*k, *size]):
+                raise TypeError("a value is not a number")
+            width, height = (int(v) for v in size)  # OverflowError: inf; ValueError: NaN
+            if [width, height] != size:
+                raise ValueError(f"width and height {size} are not whole numbers")
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            shown = repr({key: values[key] for key in list(values)[:8]})[:200]
+            raise CameraInfoError(f"camera {shown} is not fx fy cx cy width height ({exc})") from None
+        return cls.from_k(k, width, height)
 
     def to_dict(self) -> dict[str, float]:
         """JSON-able, for the model file's metadata."""

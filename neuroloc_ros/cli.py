@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "neuroloc_ros.export",
     "neuroloc_ros.data.info",
     "neuroloc_ros.synth.cli",
+    "neuroloc_ros.capture.cli",
     "neuroloc_ros.training.cli",
     "neuroloc_ros.evaluation.cli",
     "neuroloc_ros.sitemap.cli",
@@ -83,23 +84,39 @@ def configure_logging(json_output: bool = False) -> None:
     handler.to_stderr = json_output
 
 
+def _output_of(args: argparse.Namespace | None) -> str:
+    """The file or folder a command writes (its -o/--out/OUT argument), '' when it names none."""
+    for name in ("output", "out", "out_dir", "output_dir"):
+        value = getattr(args, name, None)
+        if value:
+            return str(value)
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run one subcommand; user errors end in one line on stderr and exit code 2."""
-    args = build_parser().parse_args(argv)
-    configure_logging(json_output=bool(getattr(args, "json", False)))
+    """Run one subcommand; user errors end in one line on stderr and exit code 2.
+
+    The parser is built inside the handlers: importing the command modules takes seconds, and a
+    Ctrl-C in them is one line too.
+    """
+    args: argparse.Namespace | None = None
     try:
+        args = build_parser().parse_args(argv)
+        configure_logging(json_output=bool(getattr(args, "json", False)))
         return int(args.func(args) or 0)
     except NeuroLocError as exc:
         print(f"neuroloc: error: {exc}", file=sys.stderr)
         return 2
-    except OSError as exc:  # e.g. an output folder that cannot be written
+    except OSError as exc:  # e.g. an output folder that cannot be written, a full disk
         if exc.errno == errno.EPIPE:  # output piped into e.g. `head`, which stopped reading
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             return 0
-        print(f"neuroloc: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        where = exc.filename or _output_of(args)
+        what = exc.strerror or str(exc) or type(exc).__name__
+        print(f"neuroloc: error: {where}: {what}" if where else f"neuroloc: error: {what}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:  # Ctrl-C: one line (what was kept, when the command says)
-        print(f"neuroloc: {exc or 'interrupted'}", file=sys.stderr)
+        print(f"neuroloc: {str(exc) or 'interrupted'}", file=sys.stderr)
         return 130
 
 

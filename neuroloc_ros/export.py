@@ -85,6 +85,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     options = cli_options(args)
     from neuroloc_ros.modelfile.build import export_checkpoint, export_untrained, weights_of
 
+    camera = _camera_from(args.camera_from) if args.camera_from is not None else None
     if args.untrained:
         out = export_untrained(
             args.output,
@@ -95,25 +96,29 @@ def _cmd_export(args: argparse.Namespace) -> int:
             precision=args.precision,
             seed=args.seed,
             options=options,
+            camera=camera,
         )
     else:
         ckpt = weights_of(args.checkpoint)
-        if args.camera_from is not None:
+        if camera is not None:
             from dataclasses import replace
 
-            from neuroloc_ros.data import open_dataset
-
-            camera = open_dataset(args.camera_from[0], args.camera_from[1]).camera()
-            if camera is None:
-                raise NeuroLocError(
-                    f"{args.camera_from[1]}: the {args.camera_from[0]} dataset records no intrinsics"
-                )
             ckpt = replace(ckpt, dataset={**ckpt.dataset, "camera": camera.to_dict()})
         out = export_checkpoint(
             ckpt, args.output, args.precision, source=str(args.checkpoint), options=options
         )
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)", file=sys.stderr)
     return 0
+
+
+def _camera_from(camera_from: list[Any]) -> Any:
+    """The camera of `--camera-from FORMAT ROOT`; NeuroLocError when the dataset records none."""
+    from neuroloc_ros.data import open_dataset
+
+    camera = open_dataset(camera_from[0], camera_from[1]).camera()
+    if camera is None:
+        raise NeuroLocError(f"{camera_from[1]}: the {camera_from[0]} dataset records no intrinsics")
+    return camera
 
 
 def _cmd_info(args: argparse.Namespace) -> int:

@@ -32,6 +32,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("the checkpoint", ("neuroloc_ros.checkpoint",)),
     ("the model file", ("neuroloc_ros.modelfile",)),
     ("datasets and synthetic scenes", ("neuroloc_ros.data", "neuroloc_ros.synth")),
+    ("structure from motion (capture)", ("neuroloc_ros.capture",)),
     ("the site map", ("neuroloc_ros.sitemap",)),
     ("evaluation", ("neuroloc_ros.evaluation",)),
     (

@@ -135,7 +135,7 @@ def test_dataset_arguments_and_options(stairs: Path) -> None:
     assert len(dataset_from_args(args, "test")) == 6
     with pytest.raises(NeuroLocError, match="format 7scenes takes no option holdout"):
         open_dataset("7scenes", stairs, holdout=3)
-    with pytest.raises(NeuroLocError, match="unknown dataset format 'colmap'"):
-        open_dataset("colmap", stairs)
+    with pytest.raises(NeuroLocError, match="unknown dataset format 'kitti'"):
+        open_dataset("kitti", stairs)
     with pytest.raises(NeuroLocError, match="unknown split 'val'"):
         open_dataset("7scenes", stairs, "val")

@@ -307,3 +307,33 @@ def test_a_forged_scale_or_lens_is_refused_in_one_line(built, tmp_path, change, 
     with pytest.raises(NeuroLocError, match=problem) as caught:
         read_site_map(bad)
     assert "\n" not in str(caught.value)
+
+
+def zoomed(rgb: np.ndarray, factor: float) -> np.ndarray:
+    """The image a camera with `factor` x the focal length takes from the same pose."""
+    h, w = rgb.shape[:2]
+    ch, cw = round(h / factor), round(w / factor)
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    return cv2.resize(rgb[y0 : y0 + ch, x0 : x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def test_a_zoomed_camera_gets_no_confident_wrong_pose(built, map_scene):
+    refiner = Refiner(read_site_map(built[0]))
+    test = open_dataset("7scenes", map_scene, "test")
+    outcomes = {1.0: [], 1.3: []}
+    for factor, found in outcomes.items():
+        for i in range(0, len(test), 2):
+            frame = test.frames[i]
+            result = refiner.refine(
+                zoomed(test.load_image(i), factor), frame.position, frame.orientation_wxyz
+            )
+            error = np.linalg.norm(result.position - frame.position) if result.refined else np.nan
+            found.append((result.status, error, result.confidence))
+    right = [o for o in outcomes[1.0] if o[0] == "refined"]
+    median = float(np.median([e for _, e, _ in right]))
+    assert len(right) >= 0.6 * len(outcomes[1.0])
+    zoomed_refined = [o for o in outcomes[1.3] if o[0] == "refined"]
+    # The focal length is a nuisance in the covariance: a wrong one lowers the confidence.
+    assert np.median([c for _, _, c in zoomed_refined]) < np.median([c for _, _, c in right])
+    confident_wrong = [(e, c) for s, e, c in outcomes[1.3] if s == "refined" and c >= 0.5 and e > 10 * median]
+    assert confident_wrong == []

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from neuroloc_ros.argtypes import int_in
 from neuroloc_ros.bench.machine import bench_json
 from neuroloc_ros.model.config import BACKBONES
 from neuroloc_ros.resources import bundled
@@ -398,7 +399,7 @@ def register(benches: argparse._SubParsersAction) -> None:
         "model", help="latency of every exported form against the sgemm peak and the bare backbone; Hebbian"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--threads", type=int_in(1, 64), default=2, help="torch threads, 1 to 64 (default 2)")
     p.add_argument("--size", type=int, default=256, help="input size of the untrained model (default 256)")
     p.add_argument(
         "--backbone", choices=BACKBONES, default="resnet34", help="of the untrained model (%(default)s)"

@@ -20,6 +20,7 @@ FORMATS: dict[str, tuple[str, tuple[str, ...]]] = {
     "nerfstudio": ("neuroloc_ros.data.nerfstudio:load", ("holdout", "strict", "downscale")),
     "llff": ("neuroloc_ros.data.llff:load", ("holdout", "downscale")),
     "bag": ("neuroloc_ros.data.bag:load", ("image_topic", "gt_topic", "max_gap_ms", "holdout")),
+    "colmap": ("neuroloc_ros.data.colmap:load", ("holdout", "colmap_images")),
 }
 SPLITS = ("train", "test")
 
@@ -61,8 +62,8 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         metavar="N",
         default=None,
-        help="nerfstudio/llff/bag: every Nth frame is the test split (nerfstudio and llff default 8; "
-        "bag default 0: the whole bag in both splits)",
+        help="nerfstudio/llff/colmap/bag: every Nth frame is the test split (nerfstudio, llff and colmap "
+        "default 8; bag default 0: the whole bag in both splits)",
     )
     group.add_argument(
         "--downscale",
@@ -90,6 +91,13 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         default=None,
         help="nerfstudio: a frame whose image file is absent is an error (default: skipped, counted, warned)",
+    )
+    group.add_argument(
+        "--colmap-images",
+        type=Path,
+        metavar="DIR",
+        default=None,
+        help="colmap: the images folder (default: images/ in ROOT, beside the model or beside ROOT)",
     )
     group.add_argument(
         "--robotcar-poses",

@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters.camera import CameraInfoError, Distortion, PinholeCamera, same_aspect
+from msg_adapters.image import ImageConversionError, compressed_size
 from msg_adapters.pose import canonical, matrix_to_quat
 from neuroloc_ros.errors import NeuroLocError
 
@@ -62,13 +63,47 @@ def make_frame(
     )
 
 
+MAX_IMAGE_PIXELS = 100_000_000
+"""The largest image file a dataset may hold (100 megapixels; 2.4 GB of memory in OpenCV's decode,
+its colour conversion and a copy), read from a PNG's or JPEG's header before it is decoded."""
+_HEADER_BYTES = 1 << 18
+
+
+def image_file_header_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG or JPEG file's header without decoding it; None for other formats.
+
+    NeuroLocError when the header of a PNG or JPEG cannot be parsed from the file's first 256 kB.
+    """
+    with path.open("rb") as handle:
+        head = handle.read(_HEADER_BYTES)
+    kind = "png" if head.startswith(b"\x89PNG") else "jpeg" if head.startswith(b"\xff\xd8") else None
+    if kind is None:
+        return None
+    try:
+        return compressed_size(kind, head)
+    except ImageConversionError as exc:
+        raise NeuroLocError(f"{path}: not a readable image ({exc})") from None
+
+
 def read_image_file(path: Path) -> NDArray[np.uint8]:
-    """An image file as HxWx3 RGB uint8."""
+    """An image file as HxWx3 RGB uint8; a PNG or JPEG over MAX_IMAGE_PIXELS is refused undecoded."""
     if not path.is_file():
         raise NeuroLocError(f"{path}: image not found")
+    declared = image_file_header_size(path)
+    if declared is not None and declared[0] * declared[1] > MAX_IMAGE_PIXELS:
+        width, height = declared
+        raise NeuroLocError(
+            f"{path}: image of {width}x{height} ({width * height / 1e6:.0f} megapixels) is larger than "
+            f"{MAX_IMAGE_PIXELS // 1_000_000} megapixels (not decoded)"
+        )
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise NeuroLocError(f"{path}: not a readable image")
+    if bgr.shape[0] * bgr.shape[1] > MAX_IMAGE_PIXELS:  # a format without a header read above
+        raise NeuroLocError(
+            f"{path}: image of {bgr.shape[1]}x{bgr.shape[0]} is larger than "
+            f"{MAX_IMAGE_PIXELS // 1_000_000} megapixels"
+        )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 

@@ -46,6 +46,8 @@ DEFAULT_HOLDOUT = 8
 PERSPECTIVE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 """Perspective camera_model values: k1 k2 p1 p2 k3 in OpenCV's model, as nerfstudio reads them."""
 FISHEYE_MODEL = "OPENCV_FISHEYE"
+UNITS_KEY = "neuroloc_units"
+"""The key `neuroloc capture` writes: how the poses are scaled (metres, or SfM units)."""
 """The camera_model of OpenCV's fisheye (equidistant) model: k1 k2 k3 k4."""
 log = logging.getLogger(__name__)
 
@@ -257,7 +259,8 @@ def load(
         raise NeuroLocError(f"{json_file}: --holdout must be at least 2, got {holdout}")
     if downscale < 1:
         raise NeuroLocError(f"{json_file}: --downscale must be at least 1, got {downscale}")
-    parsed = _entries(json_file, _read_json(json_file))
+    content = _read_json(json_file)
+    parsed = _entries(json_file, content)
     listed = [
         (index, entry) for index, entry in enumerate(parsed) if (index % holdout == 0) == (split == "test")
     ]
@@ -300,4 +303,6 @@ def load(
                 distortion=entry.distortion,
             )
         )
-    return PoseDataset(name="nerfstudio", root=root, split=split, frames=frames)
+    units = content.get(UNITS_KEY)  # written by `neuroloc capture`: how the poses are scaled
+    info = {"units": str(units)} if units is not None else {}
+    return PoseDataset(name="nerfstudio", root=root, split=split, frames=frames, info=info)

@@ -23,10 +23,11 @@ from neuroloc_ros.data.base import (
     read_lines,
     rotation_to_quat,
 )
-from neuroloc_ros.errors import NeuroLocError
+from neuroloc_ros.errors import NeuroLocError, first_line
 
 INTRINSICS = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+MAX_SYNTH_JSON_BYTES = 1 << 20
 _SEQUENCE = re.compile(r"sequence(\d+)", re.IGNORECASE)
 
 
@@ -44,11 +45,17 @@ def read_intrinsics(root: Path) -> np.ndarray:
     if not path.is_file():
         return INTRINSICS
     try:
+        if path.stat().st_size > MAX_SYNTH_JSON_BYTES:
+            raise NeuroLocError(f"{path}: {path.stat().st_size} bytes (at most {MAX_SYNTH_JSON_BYTES})")
         K = np.array(json.loads(path.read_text())["intrinsics"]["K"], dtype=np.float64)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise NeuroLocError(f"{path}: no intrinsics K ({exc})") from exc
+    except RecursionError:
+        raise NeuroLocError(f"{path}: nested too deeply to read") from None
+    except (OSError, ValueError, KeyError, TypeError, OverflowError) as exc:  # OverflowError: 10**400
+        raise NeuroLocError(f"{path}: no intrinsics K ({first_line(exc)})") from None
     if K.shape != (3, 3):
         raise NeuroLocError(f"{path}: intrinsics K is not 3x3")
+    if not np.isfinite(K).all():
+        raise NeuroLocError(f"{path}: intrinsics K is not finite")
     return K
 
 

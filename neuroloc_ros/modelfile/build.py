@@ -16,9 +16,10 @@ from typing import TYPE_CHECKING, Any
 
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.model.config import ModelConfig
-from neuroloc_ros.modelfile.contract import PRECISIONS, ExportOptions
+from neuroloc_ros.modelfile.contract import INPUT_SIZES, PRECISIONS, ExportOptions, check_free_space
 
 if TYPE_CHECKING:
+    from msg_adapters.camera import PinholeCamera
     from neuroloc_ros.checkpoint import Checkpoint, PoseStats
     from neuroloc_ros.gridspec import GridSpec
     from neuroloc_ros.model.exported import ExportedNeuroLoc
@@ -104,8 +105,14 @@ def _export(
     validation: dict[str, Any] | None,
     uncertainty: dict[str, list[float]] | None = None,
     options: ExportOptions | None = None,
+    camera: dict[str, float] | None = None,
 ) -> Path:
-    """Write the model file of an eager network with what its metadata records."""
+    """Write the model file of an eager network with what its metadata records.
+
+    `camera`: the training camera, when the dataset's record has none (an untrained export's).
+    A disk without room for the weights is refused before anything is written (torch.jit.save
+    aborts the process on a full disk, leaving its temporary file behind).
+    """
     module = build_exported(
         net,
         cfg,
@@ -127,10 +134,12 @@ def _export(
         "pose_stats": pose_stats.to_dict(),
         "grid": grid.to_dict(),
         "dataset": dataset,
-        "camera": dataset.get("camera"),
+        "camera": dataset.get("camera") or camera,
         "validation": validation,
         "uncertainty": uncertainty,
     }
+    weights = sum(t.numel() * t.element_size() for t in module.state_dict().values())
+    check_free_space(Path(out), weights)
     return write_model(module, metadata, out, options)
 
 
@@ -230,11 +239,19 @@ def export_untrained(
     seed: int = 0,
     options: ExportOptions | None = None,
     uncertainty: dict[str, list[float]] | None = None,
+    camera: PinholeCamera | None = None,
 ) -> Path:
     """Write a model file with random weights (pose stats mean 0 / std 1), for tests and benches.
 
-    `uncertainty`: a calibration (coefficients and tau) to export the uncertainty outputs with.
+    `uncertainty`: a calibration (coefficients and tau) to export the uncertainty outputs with;
+    `camera`: the training camera to record (`--camera-from`). `input_size` within INPUT_SIZES,
+    what every loader accepts.
     """
+    low, high = INPUT_SIZES
+    if isinstance(input_size, bool) or not isinstance(input_size, int) or not low <= input_size <= high:
+        raise NeuroLocError(
+            f"{out}: input size {input_size} is outside {low}..{high} (what a model file may ask for)"
+        )
     import torch
 
     from neuroloc_ros.checkpoint import PoseStats, default_normalization
@@ -252,6 +269,7 @@ def export_untrained(
         pose_stats=PoseStats(),
         grid=untrained_grid(),
         dataset={},
+        camera=camera.to_dict() if camera is not None else None,
         validation=None,
         options=options,
         uncertainty=uncertainty,

@@ -18,8 +18,10 @@ Files are written atomically with the mode a plain `open` gives (0o666 less the 
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -49,6 +51,7 @@ __all__ = [
     "TORCHSCRIPT_FORMAT",
     "UNCERTAINTY_OUTPUTS",
     "ExportOptions",
+    "check_free_space",
     "check_outputs",
     "file_mode",
     "file_sha256",
@@ -199,15 +202,38 @@ def check_outputs(path: Path, outputs: Any, batch: int) -> None:
             )
 
 
-def write_atomically(out: Path, save: Callable[[Path], None]) -> Path:
+FREE_SPACE_MARGIN = 16 << 20
+"""Room kept free beyond a file's estimated size (its code, metadata and the file system's own)."""
+
+
+def check_free_space(out: Path, expected_bytes: int) -> None:
+    """NeuroLocError naming `out` when its folder's file system has no room for `expected_bytes`."""
+    out = Path(out)
+    folder = next((p for p in (out.parent, *out.parent.parents) if p.exists()), Path())
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return  # nothing to measure: the write itself reports
+    if free < expected_bytes + FREE_SPACE_MARGIN:
+        raise NeuroLocError(
+            f"{out}: not enough free space ({free / 1e6:.1f} MB free in {folder}, the file needs about "
+            f"{(expected_bytes + FREE_SPACE_MARGIN) / 1e6:.1f} MB); nothing written"
+        )
+
+
+def write_atomically(out: Path, save: Callable[[Path], None], expected_bytes: int = 0) -> Path:
     """Call save(tmp) on a temporary file beside `out`, then rename it to `out` (never half a file).
 
     The temporary file is private (0600) while it is written; `out` gets `file_mode()`, as a file
-    written in place would.
+    written in place would. `expected_bytes` (an estimate of the file's size) is checked against the
+    free space first; a disk that fills while writing is one line naming `out`, the temporary file
+    removed.
     """
     out = Path(out)
     if out.is_dir():
         raise NeuroLocError(f"{out}: is a directory, not a model file to write")
+    if expected_bytes:
+        check_free_space(out, expected_bytes)
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=out.parent, prefix=f".{out.name}.", delete=False) as handle:
         tmp = Path(handle.name)
@@ -215,6 +241,13 @@ def write_atomically(out: Path, save: Callable[[Path], None]) -> Path:
         save(tmp)
         tmp.chmod(file_mode())
         tmp.replace(out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.errno in {errno.ENOSPC, errno.EDQUOT}:
+            raise NeuroLocError(
+                f"{out}: {exc.strerror or 'no space left on device'}; nothing written"
+            ) from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -138,6 +138,7 @@ class Localizer:
                     f"{self.path}: cannot load the model on {device} ({first_line(exc)})"
                 ) from None
             self.module = load_torchscript(self.path, self.metadata, self.device)
+            _check_weights_precision(self.path, self.module, self.stored_precision)
             if self.precision != self.stored_precision:
                 self.module = cast_torchscript(self.module, self.precision)
                 why = "as asked" if precision != AUTO else f"no native bf16 on {self.cpu.describe()}"
@@ -418,3 +419,23 @@ def non_finite_frames(pred: Prediction) -> list[int]:
     if pred.confidence is not None:
         ok &= np.isfinite(pred.confidence)
     return np.flatnonzero(~ok).tolist()
+
+
+def _check_weights_precision(path: Path, module: torch.jit.ScriptModule, stored: str) -> None:
+    """NeuroLocError when the weights are not in the precision the metadata records.
+
+    A file's metadata saying fp32 over bf16 weights would run bf16 while every report said fp32.
+    The weights are the state dict of an unfrozen file, the tensor constants of a frozen one. The
+    other way round is not checked: a frozen bf16 file may hold float32 constants it casts.
+    """
+    tensors = list(module.state_dict().values())
+    if not tensors:
+        constants = module.graph.findAllNodes("prim::Constant")
+        tensors = [n.output().toIValue() for n in constants if n.output().type().kind() == "TensorType"]
+    kinds = {t.dtype for t in tensors if isinstance(t, torch.Tensor) and t.is_floating_point()}
+    half = kinds & {torch.bfloat16, torch.float16}
+    if stored == "fp32" and half:
+        found = ", ".join(sorted(str(k).removeprefix("torch.") for k in half))
+        raise NeuroLocError(
+            f"{path}: metadata precision fp32, but the weights are {found} (a mislabelled file)"
+        )

@@ -8,15 +8,21 @@ layers of the network, or the replaying side between sending an image and stampi
 arrival. `settle` moves what is alive into the permanent generation (`gc.freeze`), so later
 collections walk only what was allocated since; collecting first keeps garbage out of it, and
 unfreezing first lets a swapped-out model be collected.
+
+`release` is for what a refused swap leaves: the model and map it loaded are garbage by then, in
+reference cycles that only a full collection finds, and their freed memory sits in the C
+allocator's arenas until `malloc_trim` hands it back to the system.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import gc
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-__all__ = ["settle", "settled"]
+__all__ = ["release", "settle", "settled"]
 
 
 def settle() -> None:
@@ -24,6 +30,16 @@ def settle() -> None:
     gc.unfreeze()
     gc.collect()
     gc.freeze()
+
+
+def release() -> None:
+    """`settle`, then give the C heap's free memory back to the system (glibc; elsewhere a no-op)."""
+    settle()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 @contextmanager

@@ -151,11 +151,10 @@ class NeuroLocNode(LifecycleNode):
             return SetParametersResult(successful=False, reason=str(exc))
         changed = {name for name in values if getattr(new, name) != getattr(self.settings, name)}
         if self._model is not None and changed & MODEL_PARAMETERS:
-            try:
-                model = load_model(new, self._load_log)
-            except NeuroLocError as exc:
-                self.get_logger().error(f"model not swapped, the old one keeps serving: {exc}")
-                return SetParametersResult(successful=False, reason=f"model not swapped: {exc}")
+            model, refusal = self._load_for_swap(new)
+            if model is None:
+                self.get_logger().error(f"model not swapped, the old one keeps serving: {refusal}")
+                return SetParametersResult(successful=False, reason=f"model not swapped: {refusal}")
             with self._model_lock:
                 old, self._model = self._model, model
             if old.refined is not None:
@@ -178,6 +177,22 @@ class NeuroLocNode(LifecycleNode):
         if self._subscription is not None and changed & SUBSCRIPTION_PARAMETERS:
             self._subscribe()
         return SetParametersResult(successful=True)
+
+    def _load_for_swap(self, settings: NodeSettings) -> tuple[ServingModel | None, str]:
+        """The model (and map) of `settings`, or None and the one-line reason it cannot serve.
+
+        A refused load leaves its model and map as garbage in reference cycles (the exception's
+        frames hold them): they are collected and their memory handed back before the answer.
+        """
+        refusal = ""
+        try:
+            return load_model(settings, self._load_log), ""
+        except NeuroLocError as exc:
+            refusal = str(exc)
+        except Exception as exc:  # whatever a hostile file raises, the node answers and keeps serving
+            refusal = f"{type(exc).__name__}: {first_line(exc)}"
+        heap.release()
+        return None, refusal
 
     # --- lifecycle ----------------------------------------------------------------------------
 
@@ -202,12 +217,12 @@ class NeuroLocNode(LifecycleNode):
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Load and test-run the model, create the output publishers."""
-        try:
-            self._model = load_model(self.settings, self._load_log)
-        except NeuroLocError as exc:
-            self.get_logger().error(f"cannot load model: {exc}")
-            self.stats.last_error = str(exc)
+        model, refusal = self._load_for_swap(self.settings)
+        if model is None:
+            self.get_logger().error(f"cannot load model: {refusal}")
+            self.stats.last_error = refusal
             return TransitionCallbackReturn.FAILURE
+        self._model = model
         publisher = self.create_lifecycle_publisher
         self._outputs = {
             "pose": publisher(PoseStamped, "~/pose", POSE_QOS),
@@ -531,11 +546,21 @@ def main(argv: list[str] | None = None) -> int:
         node = NeuroLocNode()
         if node.settings.autostart:
             if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                if not node.stats.last_error:  # on_configure logged its line; anything else says one
+                    print("neuroloc_node: error: configure failed", file=sys.stderr)
                 return 1
             node.trigger_activate()
         executor.add_node(node)
         while rclpy.ok() and not node.finished:
-            executor.spin_once(timeout_sec=0.2)
+            try:
+                executor.spin_once(timeout_sec=0.2)
+            except (KeyboardInterrupt, ExternalShutdownException):
+                raise
+            except Exception as exc:  # a callback's error must not end a node that serves
+                node.get_logger().error(
+                    f"a callback failed ({type(exc).__name__}: {first_line(exc)}); the node keeps running",
+                    throttle_duration_sec=WARN_THROTTLE_S,
+                )
     except (NeuroLocError, ParameterException) as exc:
         print(f"neuroloc_node: error: {exc}", file=sys.stderr)
         code = 1

@@ -50,6 +50,9 @@ DEFAULT_INTRINSICS_TOLERANCE = 0.01
 MIN_RATE_HZ = 1e-3
 MAX_PATH_CHARS = 4096
 
+MAX_THREADS = 64
+"""The most inference threads the node accepts: OpenMP ends the process, without a line, when it
+cannot create the threads it is asked for (hundreds, on a small machine)."""
 # Parameters whose change means loading (and test-running) a model before it is swapped in.
 MODEL_PARAMETERS = frozenset({"model_path", "map_path", "device", "num_threads", "precision"})
 # Parameters of the refinement, applied to the next frame.
@@ -104,8 +107,8 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
             "num_threads",
             0,
             "CPU threads for inference (0 = the fastest of 1, 2, 4 ... cores, timed at load; above the "
-            "core count: a WARN)",
-            (0, 256),
+            f"core count: a WARN; at most {MAX_THREADS})",
+            (0, MAX_THREADS),
         ),
         ParameterSpec(
             "precision",
@@ -181,8 +184,9 @@ def parameter_specs() -> tuple[ParameterSpec, ...]:
         ParameterSpec(
             "refine_ransac_error_px",
             refine.ransac_error_px,
-            "reprojection error (pixels) within which a match is a PnP inlier",
-            (0.1, 1000.0),
+            "reprojection error (pixels) within which a match is a PnP inlier (at most 20: a looser "
+            "threshold lets mismatches in as inliers and the covariance stops meaning anything)",
+            (0.5, 20.0),
         ),
         ParameterSpec(
             "refine_max_correction_m",

@@ -12,7 +12,7 @@ import torch
 from msg_adapters.camera import PinholeCamera
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.modelfile.localizer import LoadLog, Localizer
-from neuroloc_ros.node.params import NodeSettings, parameter_specs
+from neuroloc_ros.node.params import MAX_THREADS, NodeSettings, parameter_specs
 from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL, RefinedLocalizer, default_map_path
 
 __all__ = ["HeldLog", "ServingModel", "load_model", "load_site_map", "node_settings"]
@@ -58,6 +58,8 @@ def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingMod
     """
     held = HeldLog()
     device = settings.device
+    if settings.num_threads > MAX_THREADS:
+        raise NeuroLocError(f"num_threads {settings.num_threads}: at most {MAX_THREADS}")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     localizer = Localizer(
@@ -67,6 +69,12 @@ def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingMod
         precision=settings.precision,
         log=held,
     )
+    threads = settings.num_threads
+    if threads and localizer.num_threads == threads and torch.get_num_threads() != threads:
+        raise NeuroLocError(
+            f"num_threads {settings.num_threads}: torch runs {torch.get_num_threads()} threads, "
+            "this machine could not start the threads asked for"
+        )
     size = localizer.input_size
     localizer.set_online_memory(False)
     try:
@@ -74,7 +82,14 @@ def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingMod
     except Exception as exc:  # any failure of a test run means the file cannot serve
         raise NeuroLocError(f"{settings.model_path}: test inference failed ({first_line(exc)})") from None
     localizer.set_online_memory(settings.online_memory)
-    refined, note = load_site_map(settings, localizer)
+    try:
+        refined, note = load_site_map(settings, localizer)
+    except NeuroLocError:
+        raise
+    except Exception as exc:  # a map the reader's checks missed must still be one line, never a crash
+        raise NeuroLocError(
+            f"{settings.map_path}: site map cannot be loaded ({type(exc).__name__}: {first_line(exc)})"
+        ) from None
     held.release(log or LOG.log)
     if refined is not None and not settings.num_threads:
         note += leave_a_core(localizer)

@@ -104,9 +104,20 @@ class OrbExtractor:
         return _features(keypoints, descriptors, DESCRIPTOR_BYTES["orb"])
 
 
+MIN_FEATURE_SIDE = 32
+"""The smallest image side local features are looked for on (ORB's patch is 31 pixels)."""
+
+
 def extract_features(extractor: Extractor, rgb: NDArray[np.uint8]) -> LocalFeatures:
-    """The features of an RGB or grey image at the working resolution, keypoints in its own pixels."""
+    """The features of an RGB or grey image at the working resolution, keypoints in its own pixels.
+
+    An image under MIN_FEATURE_SIDE pixels on a side has none (OpenCV's pyramids cannot be built).
+    """
     grey = to_grey(rgb)
+    if min(grey.shape[:2]) < MIN_FEATURE_SIDE:
+        return LocalFeatures(
+            np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_BYTES[extractor.name]), np.uint8)
+        )
     side = max(grey.shape[:2])
     if side <= WORKING_LONG_SIDE:
         return extractor.extract(grey)

@@ -32,7 +32,7 @@ from msg_adapters.camera import PinholeCamera, same_aspect, scaled_camera, undis
 from msg_adapters.pose import quat_to_matrix, rotation_error_deg
 from neuroloc_ros.modelfile.site_map import SiteMap
 from neuroloc_ros.sitemap.features import Extractor, LocalFeatures, extract_features, make_extractor
-from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, pose_from_rvec
+from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, pose_from_rvec, project
 from neuroloc_ros.sitemap.keyframes import nearest_keyframes
 from neuroloc_ros.sitemap.matching import match_descriptors
 from neuroloc_ros.sitemap.scale import LEGACY, MapScale
@@ -53,14 +53,30 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 REFINED = "refined"
-FALLBACKS = ("wrong_size", "no_keyframes", "few_matches", "few_inliers", "degenerate", "far_from_neuroloc")
-"""Why a frame fell back: image not the camera's size, no candidate keyframe, too few matches or
-inliers, a degenerate or non-finite solution, a refined pose too far from NeuroLoc's."""
+FALLBACKS = (
+    "wrong_size",
+    "no_keyframes",
+    "few_matches",
+    "few_inliers",
+    "degenerate",
+    "far_from_neuroloc",
+    "wrong_camera",
+)
+"""Why a frame fell back: image not of the camera's aspect, no candidate keyframe, too few matches
+or inliers, a degenerate or non-finite solution, a refined pose too far from NeuroLoc's on ordinary
+evidence, inliers that put the focal length elsewhere than the camera's."""
 RANSAC_CONFIDENCE = 0.9999
 RANSAC_MAX_ITERATIONS = 1000
 RANSAC_SEED = 0
 SOURCES = ("neuroloc", "retrieval")
 """Which keyframes held most of a refined pose's inliers: those near NeuroLoc's pose, or in appearance."""
+FOCAL_TOLERANCE = 0.15
+"""The camera's focal length is trusted within 15 %: the pose's covariance carries that much focal
+uncertainty (a prior on log f in the Gauss-Newton information), and a frame whose inliers put log f
+further than this plus 3 sigma from the camera's falls back (`wrong_camera`): PnP with a wrong focal
+length trades it for depth and still fits, confidently wrong (issue 26: a 1.3x zoom gave 0.5 m at
+confidence 0.87). Chosen on the demo's training tail: at 5 % the inliers' one-step estimate flagged
+10 of its 67 solved frames, at 15 % one."""
 SPREAD_GRID = 8
 STRONG_SPREAD = 0.2
 """Overwhelming evidence covers at least a fifth of an 8 x 8 grid over the image with inliers."""
@@ -414,9 +430,17 @@ class Refiner:
         residual = (cv2.projectPoints(xyz[keep], rvec, tvec, k, None)[0].reshape(-1, 2) - uv[keep]).reshape(
             -1
         )
-        covariance = self._covariance(xyz[keep], position, wxyz, k, residual)
-        if covariance is None:
+        solved = self._covariance(xyz[keep], position, wxyz, k, residual)
+        if solved is None:
             return fallback("degenerate", "degenerate geometry (the PnP Jacobian is singular)", len(keep))
+        covariance, log_focal, log_focal_sigma = solved
+        if abs(log_focal) > FOCAL_TOLERANCE + 3.0 * log_focal_sigma:
+            return fallback(
+                "wrong_camera",
+                f"the {len(keep)} inliers put the focal length at {math.exp(log_focal):.2f}x the camera's "
+                f"(+-{log_focal_sigma:.0%}): check camera_info and the map's camera",
+                len(keep),
+            )
         rms = float(np.sqrt(np.mean(residual**2) * 2.0))
         mask = np.zeros(len(uv), dtype=bool)
         mask[keep] = True
@@ -443,17 +467,39 @@ class Refiner:
         wxyz: NDArray[np.float64],
         k: NDArray[np.float64],
         residual: NDArray[np.float64],
-    ) -> NDArray[np.float64] | None:
+    ) -> tuple[NDArray[np.float64], float, float] | None:
+        """The pose's calibrated covariance with the focal length a nuisance, and the focal evidence.
+
+        One Gauss-Newton step over (pose, log f) from the pose found: log f's step and its sigma
+        say where the inliers put the focal length; the pose's covariance is the marginal of the
+        7 x 7 one with the FOCAL_TOLERANCE prior on log f, plus the outer product of the pose's own
+        step (what a focal length at the inliers' estimate would move the pose by).
+        """
         jacobian = _world_jacobian(xyz, position, wxyz, k)
-        information = jacobian.T @ jacobian
-        if not np.isfinite(information).all() or np.linalg.cond(information) > 1e14:
+        r_cw, t_cw = camera_from_world(position, wxyz)
+        pixels = project(xyz, r_cw, t_cw, k)[0]
+        focal = (pixels - k[:2, 2]).reshape(-1)
+        full = np.c_[jacobian, focal]
+        information = full.T @ full
+        if not np.isfinite(information).all() or np.linalg.cond(information[:6, :6]) > 1e14:
             return None
-        dof = max(len(residual) - 6, 1)
+        dof = max(len(residual) - 7, 1)
         sigma2 = max(float(residual @ residual) / dof, 0.05**2)
-        covariance = sigma2 * np.linalg.inv(information)
+        try:
+            free = np.linalg.inv(information)
+            step = -(free @ (full.T @ residual))
+            prior = information.copy()
+            prior[6, 6] += sigma2 / FOCAL_TOLERANCE**2
+            covariance = sigma2 * np.linalg.inv(prior)[:6, :6] + np.outer(step[:6], step[:6])
+        except np.linalg.LinAlgError:
+            return None
+        log_focal = float(step[6])
+        log_focal_sigma = math.sqrt(max(sigma2 * float(free[6, 6]), 0.0))
         scale = np.sqrt(np.r_[[self._scale_position] * 3, [self._scale_rotation] * 3])
         covariance = covariance * np.outer(scale, scale)
         covariance = 0.5 * (covariance + covariance.T)
         if not np.isfinite(covariance).all() or np.linalg.eigvalsh(covariance).min() <= 0.0:
             return None
-        return covariance
+        if not (math.isfinite(log_focal) and math.isfinite(log_focal_sigma)):
+            return None
+        return covariance, log_focal, log_focal_sigma

@@ -16,6 +16,8 @@ THUMBNAIL = THUMBNAIL_SIZE
 def thumbnail(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
     """A 32 x 24 grey thumbnail of an RGB image, flattened, zero mean and unit norm (float32)."""
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+    if grey.size == 0:
+        return np.zeros(THUMBNAIL[0] * THUMBNAIL[1], np.float32)
     small = cv2.resize(grey, THUMBNAIL, interpolation=cv2.INTER_AREA).astype(np.float32).reshape(-1)
     small -= small.mean()
     norm = float(np.linalg.norm(small))

@@ -5,9 +5,14 @@ import re
 from pathlib import Path
 
 from neuroloc_ros import bags
+from neuroloc_ros.argtypes import float_in
 from neuroloc_ros.errors import NeuroLocError
 
 _SIZE = re.compile(r"(\d+)[xX](\d+)")
+MIN_SIDE, MAX_SIDE = 16, 8192
+MAX_PIXELS = 16_000_000
+"""The largest frame rendered: what the node decodes (msg_adapters.image.ImageLimits)."""
+MAX_FPS = 1000.0
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -15,7 +20,12 @@ def parse_size(text: str) -> tuple[int, int]:
     found = _SIZE.fullmatch(text.strip())
     if found is None:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x480, got {text!r}")
-    return int(found.group(1)), int(found.group(2))
+    width, height = int(found.group(1)), int(found.group(2))
+    if not (MIN_SIDE <= width <= MAX_SIDE and MIN_SIDE <= height <= MAX_SIDE) or width * height > MAX_PIXELS:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: width and height must be {MIN_SIDE} to {MAX_SIDE} px, at most {MAX_PIXELS} pixels"
+        )
+    return width, height
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -36,7 +46,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--train-sequences", type=int, default=2, metavar="N", help="%(default)s")
     parser.add_argument("--test-sequences", type=int, default=1, metavar="N", help="%(default)s")
     parser.add_argument(
-        "--fps", type=float, default=10.0, help="frame rate of the bag stamps (%(default)s Hz)"
+        "--fps",
+        type=float_in(0.0, MAX_FPS),
+        default=10.0,
+        help=f"frame rate of the bag stamps (%(default)s Hz, > 0 and at most {MAX_FPS:g})",
     )
     parser.add_argument("--boxes", type=int, default=8, help="box objects in the room (%(default)s)")
     parser.add_argument(

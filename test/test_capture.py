@@ -1,0 +1,300 @@
+"""`neuroloc capture` through the real CLI: synthetic scenes without poses, the llff sample, bad input."""
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from msg_adapters.pose import quat_to_matrix
+from neuroloc_ros.capture.frames import read_shots
+from neuroloc_ros.capture.scale import align, rotation_errors_deg, umeyama
+from neuroloc_ros.capture.sfm import image_pairs
+from neuroloc_ros.cli import main
+from neuroloc_ros.data import open_dataset
+from neuroloc_ros.errors import NeuroLocError
+
+pytest.importorskip("pycolmap")
+
+FRAMES, SIZE = 80, (320, 240)
+SEGMENT = range(28, 62)
+"""The frames of the rendered loop that SIFT reconstructs as one model (the others face bare walls)."""
+KNOWN = [
+    "--camera-model",
+    "PINHOLE",
+    "--camera-params",
+    "292.5,292.5,160.5,120.5",
+    "--peak-threshold",
+    "0.004",
+]
+"""synth.json's K at 320 x 240 in COLMAP's pixel convention, and more features from flat textures."""
+SFM_UNITS = "scale unknown: poses in SfM units"
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A rendered room, one loop of 80 frames at 320 x 240, also as a bag with its ground truth.
+
+    segment/ holds SEGMENT's images of it.
+    """
+    from neuroloc_ros.synth.generate import BagOptions, SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("capture") / "scene"
+    config = SynthConfig(
+        seed=6, frames=FRAMES, width=SIZE[0], height=SIZE[1], train_sequences=1, test_sequences=1,
+        bag=BagOptions(sequences=(1,)),
+    )  # fmt: skip
+    generate(config, out, progress=False)
+    (out / "segment").mkdir()
+    for i in SEGMENT:
+        name = f"frame-{i:06d}.color.png"
+        shutil.copy(out / "seq-01" / name, out / "segment" / name)
+    return out
+
+
+def capture(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict | str]:
+    """Run `neuroloc capture ARGS --threads 1 --json`: (exit code, the summary or stderr)."""
+    code = main(["capture", *args, "--threads", "1", "--json"])
+    out, err = capsys.readouterr()
+    return code, (json.loads(out) if code == 0 else err)
+
+
+def by_name(frames: list, key=lambda f: f.image.name) -> dict:
+    return {key(f): f for f in frames}
+
+
+def all_frames(fmt: str, root: Path) -> list:
+    return open_dataset(fmt, root, "train").frames + open_dataset(fmt, root, "test").frames
+
+
+def seq_01(scene: Path) -> list:
+    """The true frames of the scene's first sequence (its file names repeat in the second)."""
+    return [f for f in all_frames("7scenes", scene) if f.image.parent.name == "seq-01"]
+
+
+def compare(captured: list, truth: list, key=lambda f: f.image.name) -> dict[str, float]:
+    """Sim(3) of captured centres onto the true ones: scale, RMSE share of the extent, rotation error."""
+    est, ref = by_name(captured, key), by_name(truth, key)
+    names = sorted(set(est) & set(ref))
+    source = np.stack([est[n].position for n in names])
+    target = np.stack([ref[n].position for n in names])
+    scale, rotation, translation = umeyama(source, target)
+    residuals = np.linalg.norm(scale * source @ rotation.T + translation - target, axis=1)
+    rotations = rotation_errors_deg(
+        np.stack([quat_to_matrix(est[n].orientation_wxyz) for n in names]),
+        np.stack([quat_to_matrix(ref[n].orientation_wxyz) for n in names]),
+        rotation,
+    )
+    extent = float(np.ptp(target, axis=0).max())
+    return {
+        "scale": scale,
+        "rmse_share": float(np.sqrt(np.mean(residuals**2)) / extent),
+        "rotation_deg": float(rotations.max()),
+        "matched": len(names),
+    }
+
+
+@pytest.fixture(scope="module")
+def folder_capture(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("captured") / "room"
+    code = main(["capture", str(scene / "segment"), str(out), *KNOWN, "--threads", "1", "--json"])
+    assert code == 0
+    return out, json.loads((out / "capture.json").read_text())
+
+
+def test_a_folder_registers_and_lands_near_the_true_poses(
+    folder_capture: tuple[Path, dict], scene: Path
+) -> None:
+    out, record = folder_capture
+    assert record["registered"] >= 0.6 * len(SEGMENT)  # SIFT on this rendered room: see the report
+    assert record["mean_reprojection_error_px"] < 1.5
+    assert record["mean_track_length"] > 2.5
+    truth = seq_01(scene)
+    for fmt in ("colmap", "nerfstudio"):
+        errors = compare(all_frames(fmt, out), truth)
+        assert errors["matched"] == record["registered"]
+        # measured on this 320 x 240 rendered room: 4 % of the extent, 7 degrees at worst (the llff
+        # sample below holds the real-image goal of 1 degree)
+        assert errors["rmse_share"] < 0.08, (fmt, errors)
+        assert errors["rotation_deg"] < 12.0, (fmt, errors)
+
+
+def test_the_dataset_says_its_scale_is_unknown(folder_capture: tuple[Path, dict], capsys) -> None:
+    out, record = folder_capture
+    assert record["units"] == SFM_UNITS
+    assert json.loads((out / "transforms.json").read_text())["neuroloc_units"] == SFM_UNITS
+    for fmt in ("colmap", "nerfstudio"):
+        assert main(["data", "info", fmt, str(out), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["units"] == SFM_UNITS
+    assert not (out / "work").exists()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no staging folder left
+
+
+def test_colmap_and_nerfstudio_readings_agree(folder_capture: tuple[Path, dict]) -> None:
+    out, _ = folder_capture
+    colmap = by_name(all_frames("colmap", out))
+    nerfstudio = by_name(all_frames("nerfstudio", out))
+    assert colmap.keys() == nerfstudio.keys()
+    for name, frame in colmap.items():
+        np.testing.assert_allclose(frame.position, nerfstudio[name].position, atol=1e-9)
+        np.testing.assert_allclose(
+            quat_to_matrix(frame.orientation_wxyz),
+            quat_to_matrix(nerfstudio[name].orientation_wxyz),
+            atol=1e-9,
+        )
+        assert frame.distortion == nerfstudio[name].distortion
+        np.testing.assert_allclose(frame.intrinsics[:2, 2] + 0.5, nerfstudio[name].intrinsics[:2, 2])
+
+
+def test_a_bag_with_ground_truth_gives_metric_poses(scene: Path, tmp_path: Path, capsys) -> None:
+    bag = str(scene / "bags" / "seq-01")  # its CameraInfo gives the known K
+    # this small rendered room reconstructs to ~10 % of the path's extent: the default 2 % bound refuses it
+    extra = ["--peak-threshold", "0.004", "--min-registered", "0.3", "--max-scale-residual", "0.2"]
+    code, summary = capture(capsys, bag, str(tmp_path / "room"), *extra)
+    assert code == 0, summary
+    assert isinstance(summary, dict)
+    assert summary["units"].startswith("metres (Sim(3) to /ground_truth/pose")
+    truth = open_dataset("bag", scene / "bags" / "seq-01", "train").frames  # message i is frame-i.png
+    captured = by_name(all_frames("colmap", tmp_path / "room"))
+    pairs = [
+        (captured[f"frame-{i:06d}.png"], f) for i, f in enumerate(truth) if f"frame-{i:06d}.png" in captured
+    ]
+    assert len(pairs) >= 0.3 * FRAMES
+    residuals = [np.linalg.norm(mine.position - true.position) for mine, true in pairs]
+    extent = float(np.ptp(np.stack([f.position for f in truth]), axis=0).max())
+    assert np.sqrt(np.mean(np.square(residuals))) < 0.2 * extent  # metric, in the ground truth's frame
+    rotations = rotation_errors_deg(
+        np.stack([quat_to_matrix(mine.orientation_wxyz) for mine, _ in pairs]),
+        np.stack([quat_to_matrix(true.orientation_wxyz) for _, true in pairs]),
+    )
+    assert np.median(rotations) < 10.0
+    assert main(["data", "info", "colmap", str(tmp_path / "room"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["units"].startswith("metres")
+
+
+def test_scale_from_a_measured_distance(
+    folder_capture: tuple[Path, dict], scene: Path, tmp_path: Path, capsys
+) -> None:
+    truth = by_name(seq_01(scene))
+    registered = sorted(f.image.name for f in all_frames("colmap", folder_capture[0]))
+    a, b = registered[0], registered[-1]
+    metres = float(np.linalg.norm(truth[a].position - truth[b].position))
+    images = folder_capture[0] / "images"
+    scale = ["--scale-from", a, b, f"{metres:.6f}"]
+    code, summary = capture(capsys, str(images), str(tmp_path / "room"), *KNOWN, *scale)
+    assert code == 0, summary
+    assert isinstance(summary, dict)
+    assert summary["units"] == f"metres (--scale-from {a} {b} {metres:g} m)"
+    errors = compare(all_frames("colmap", tmp_path / "room"), list(truth.values()))
+    assert errors["scale"] == pytest.approx(1.0, abs=0.06)  # exact for the two; the rest as reconstructed
+
+
+def refused(capsys, source: Path, out: Path, *extra: str) -> str:
+    code, err = capture(capsys, str(source), str(out), *extra)
+    assert code == 2
+    assert isinstance(err, str)
+    assert err.count("\n") == 1, err
+    assert not out.exists()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}")]
+    return err
+
+
+def write_images(folder: Path, images: list[np.ndarray]) -> Path:
+    folder.mkdir(parents=True)
+    for i, image in enumerate(images):
+        cv2.imwrite(str(folder / f"img{i:03d}.png"), image)
+    return folder
+
+
+def test_too_few_images_are_refused(scene: Path, tmp_path: Path, capsys) -> None:
+    two = tmp_path / "two"
+    two.mkdir()
+    for name in ("frame-000000.color.png", "frame-000005.color.png"):
+        shutil.copy(scene / "seq-01" / name, two / name)
+    err = refused(capsys, two, tmp_path / "out")
+    assert "0 of 2 images registered" in err
+    assert "needs 3 or more" in err
+
+
+def test_identical_images_are_refused(scene: Path, tmp_path: Path, capsys) -> None:
+    image = cv2.imread(str(scene / "seq-01" / "frame-000000.color.png"))
+    err = refused(capsys, write_images(tmp_path / "same", [image] * 6), tmp_path / "out")
+    assert "0 of 6 images registered: all 6 images are identical" in err
+
+
+def test_textureless_images_are_refused(tmp_path: Path, capsys) -> None:
+    images = [np.full((120, 160, 3), 40 + 20 * i, np.uint8) for i in range(6)]
+    err = refused(capsys, write_images(tmp_path / "blank", images), tmp_path / "out")
+    assert "0 of 6 images registered: too few features" in err
+
+
+def test_images_without_overlap_are_refused(tmp_path: Path, capsys) -> None:
+    rng = np.random.default_rng(0)
+    images = [
+        cv2.GaussianBlur(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), (3, 3), 0) for _ in range(6)
+    ]
+    err = refused(capsys, write_images(tmp_path / "noise", images), tmp_path / "out")
+    assert "0 of 6 images registered" in err
+
+
+def test_an_existing_output_is_kept_without_overwrite(folder_capture: tuple[Path, dict], capsys) -> None:
+    out, _ = folder_capture
+    code, err = capture(capsys, str(out / "images"), str(out))
+    assert code == 2
+    assert "already exists (pass --overwrite" in str(err)
+    assert (out / "capture.json").is_file()
+
+
+def test_a_scale_source_that_disagrees_is_refused_with_the_residual() -> None:
+    rng = np.random.default_rng(1)
+    source = rng.normal(size=(30, 3))
+    target = 2.0 * source + 1.0
+    fit = align(source, target)
+    assert fit.scale == pytest.approx(2.0)
+    assert fit.rmse < 1e-9
+    assert fit.inliers == 30
+    target[3] += 50.0  # one outlier is dropped
+    assert align(source, target).inliers == 29
+    with pytest.raises(
+        NeuroLocError, match=r"RMS residual of .* m over .* camera centres, .* extent \(bound 2\.00%\)"
+    ):
+        align(source, rng.permutation(target))
+
+
+def test_pairs_are_exhaustive_for_few_images_and_sequential_with_anchors_for_many() -> None:
+    names = [f"{i:03d}" for i in range(30)]
+    assert len(image_pairs(names[:10], exhaustive_max=10, overlap=3, anchor_every=5)) == 45
+    pairs = image_pairs(names, exhaustive_max=10, overlap=3, anchor_every=10)
+    assert ("000", "001") in pairs
+    assert ("000", "003") in pairs
+    assert ("000", "004") not in pairs
+    assert ("000", "020") in pairs
+    assert ("010", "020") in pairs
+
+
+def test_frames_from_a_video(scene: Path, tmp_path: Path) -> None:
+    video = tmp_path / "walk.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, SIZE)
+    for i in range(FRAMES):
+        writer.write(cv2.imread(str(scene / "seq-01" / f"frame-{i:06d}.color.png")))
+    writer.release()
+    shots = read_shots(video, tmp_path / "images", every=3)
+    assert [s.name for s in shots] == [f"frame-{i:06d}.png" for i in range(0, FRAMES, 3)]
+    assert cv2.imread(str(tmp_path / "images" / shots[1].name)).shape == (SIZE[1], SIZE[0], 3)
+
+
+@pytest.mark.slow
+def test_the_llff_sample_registers_and_matches_its_own_poses(
+    sample_data: Path, tmp_path: Path, capsys
+) -> None:
+    horns = sample_data / "llff-horns"
+    if not horns.is_dir():
+        pytest.skip(f"real sample {horns} not found (see ../shared/data/README.md)")
+    code, summary = capture(capsys, str(horns / "images"), str(tmp_path / "horns"))
+    assert code == 0, summary
+    assert isinstance(summary, dict)
+    assert summary["registered"] >= 0.95 * 62
+    errors = compare(all_frames("colmap", tmp_path / "horns"), all_frames("llff", horns))
+    assert errors["rotation_deg"] < 1.0, errors
