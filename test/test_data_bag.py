@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from msg_adapters.camera import Distortion
 from msg_adapters.pose import slerp
 from neuroloc_ros import bags
 from neuroloc_ros.cli import main
@@ -72,7 +73,12 @@ def frame_rgb(i: int) -> np.ndarray:
     return rgb
 
 
-def write_bag(path: Path, storage: str, gt_type: str = bags.POSE_STAMPED) -> None:
+def write_bag(
+    path: Path,
+    storage: str,
+    gt_type: str = bags.POSE_STAMPED,
+    lens: tuple[str, tuple[float, ...]] | None = None,
+) -> None:
     """10 images at 10 Hz; ground truth at 20 Hz, sent out of order, missing around image 7, ending at 8."""
     K = np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
     start = 5_000_000_000
@@ -87,7 +93,9 @@ def write_bag(path: Path, storage: str, gt_type: str = bags.POSE_STAMPED) -> Non
                 stamp + 3 * MS,
                 bags.compressed_image_msg(frame_rgb(i), stamp, "cam", "png"),
             )
-            bag.write("/camera/camera_info", stamp + 3 * MS, bags.camera_info_msg(K, 16, 12, stamp, "cam"))
+            model, d = lens or ("plumb_bob", (0.0,) * 5)
+            info = bags.camera_info_msg(K, 16, 12, stamp, "cam", distortion_model=model, d=d)
+            bag.write("/camera/camera_info", stamp + 3 * MS, info)
         gt = [k for k in range(17) if not 13 <= k <= 15]
         for k in reversed(gt):
             stamp = start + k * 50 * MS
@@ -170,3 +178,18 @@ def test_data_info_on_a_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1
     assert "no topic /nope; the bag has:" in result.stderr
+
+
+def test_a_bags_camera_info_distortion_is_the_datasets_lens(tmp_path: Path) -> None:
+    write_bag(tmp_path / "plumb", "mcap", lens=("plumb_bob", (-0.1, 0.01, 0.0, 0.0, 0.0)))
+    assert open_dataset("bag", tmp_path / "plumb", max_gap_ms=60).distortion() == Distortion(
+        "opencv", (-0.1, 0.01, 0.0, 0.0)
+    )
+    write_bag(tmp_path / "fisheye", "mcap", lens=("equidistant", (0.05, 0.01, 0.0, 0.0)))
+    assert open_dataset("bag", tmp_path / "fisheye", max_gap_ms=60).distortion().model == "fisheye"
+    write_bag(tmp_path / "none", "mcap")
+    assert open_dataset("bag", tmp_path / "none", max_gap_ms=60).distortion() == Distortion()
+    write_bag(tmp_path / "odd", "mcap", lens=("kannala", (0.1, 0.0, 0.0, 0.0)))
+    with pytest.raises(NeuroLocError, match=r"unusable distortion .*kannala") as caught:
+        open_dataset("bag", tmp_path / "odd", max_gap_ms=60)
+    assert "\n" not in str(caught.value)

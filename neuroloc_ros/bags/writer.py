@@ -90,8 +90,17 @@ def compressed_image_msg(
     )
 
 
-def camera_info_msg(K: ArrayLike, width: int, height: int, stamp_ns: int, frame_id: str) -> object:
-    """A sensor_msgs/CameraInfo of a pinhole camera without distortion."""
+def camera_info_msg(
+    K: ArrayLike,
+    width: int,
+    height: int,
+    stamp_ns: int,
+    frame_id: str,
+    *,
+    distortion_model: str = "plumb_bob",
+    d: ArrayLike = (0.0, 0.0, 0.0, 0.0, 0.0),
+) -> object:
+    """A sensor_msgs/CameraInfo (default: a pinhole camera without distortion)."""
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     types = typestore().types
     projection = np.zeros((3, 4))
@@ -100,8 +109,8 @@ def camera_info_msg(K: ArrayLike, width: int, height: int, stamp_ns: int, frame_
         header=_header(stamp_ns, frame_id),
         height=int(height),
         width=int(width),
-        distortion_model="plumb_bob",
-        d=np.zeros(5),
+        distortion_model=distortion_model,
+        d=np.asarray(d, dtype=np.float64).reshape(-1),
         k=K.reshape(9),
         r=np.eye(3).reshape(9),
         p=projection.reshape(12),

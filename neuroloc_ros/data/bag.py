@@ -5,7 +5,9 @@ PoseWithCovarianceStamped, Odometry or TransformStamped, taken as the camera opt
 pose in the world) on header stamps, interpolating between the ground-truth samples on either
 side (linear position, slerp rotation). An image is kept only when a sample on each side lies
 within the maximum gap (or one has its exact stamp); the others are skipped and counted.
-Intrinsics come from the first CameraInfo on `<image topic's namespace>/camera_info`, if any.
+Intrinsics and the lens's distortion (its `distortion_model` plumb_bob, rational_polynomial or
+equidistant with D; "" or an all-zero D: none) come from the first CameraInfo on
+`<image topic's namespace>/camera_info`, if any.
 """
 
 from pathlib import Path
@@ -13,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from msg_adapters.camera import CameraInfoError, Distortion
 from neuroloc_ros import bags
 from neuroloc_ros.data.base import Frame, PoseDataset, make_frame
 from neuroloc_ros.data.matching import PoseMatch, match_poses
@@ -21,9 +24,19 @@ from neuroloc_ros.errors import NeuroLocError
 __all__ = ["BagDataset", "PoseMatch", "load", "match_poses"]
 
 
-def _camera_matrix(bag: Path, image_topic: str) -> NDArray[np.float64] | None:
+def _camera(bag: Path, image_topic: str) -> tuple[NDArray[np.float64] | None, Distortion]:
+    """The first CameraInfo's K and lens; (None, no distortion) without one."""
     info = bags.first_camera_info(bag, image_topic)
-    return None if info is None else np.asarray(info[0].k, dtype=np.float64).reshape(3, 3)
+    if info is None:
+        return None, Distortion()
+    msg = info[0]
+    try:
+        lens = Distortion.from_camera_info(str(getattr(msg, "distortion_model", "")), getattr(msg, "d", ()))
+    except (CameraInfoError, ValueError, TypeError) as exc:
+        raise NeuroLocError(
+            f"{bag}: the CameraInfo beside {image_topic} has an unusable distortion ({exc})"
+        ) from None
+    return np.asarray(msg.k, dtype=np.float64).reshape(3, 3), lens
 
 
 class BagDataset(PoseDataset):
@@ -70,7 +83,7 @@ def load(
         gt.orientations,
         round(max_gap_ms * 1e6),
     )
-    intrinsics = _camera_matrix(root, image_topic)
+    intrinsics, lens = _camera(root, image_topic)
     sequence = root.stem
     frames: list[Frame] = []
     matched_indices = np.flatnonzero(match.matched)
@@ -86,6 +99,7 @@ def load(
                 image_stamps[i],
                 root,
                 intrinsics=intrinsics,
+                distortion=lens,
                 bag_time_ns=bag_time,
                 bag_index=index,
             )

@@ -34,7 +34,14 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from msg_adapters.camera import Distortion, PinholeCamera, camera_difference, undistort_points
+from msg_adapters.camera import (
+    CameraInfoError,
+    Distortion,
+    PinholeCamera,
+    camera_difference,
+    check_distortion,
+    undistort_points,
+)
 from msg_adapters.pose import rotation_error_deg, rotation_error_vectors
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.errors import NeuroLocError
@@ -283,6 +290,10 @@ class _Build:
         self.localizer = Localizer(model)
         self.camera = _check_camera(dataset, self.localizer)
         self.distortion = dataset.distortion()
+        try:
+            check_distortion(self.camera, self.distortion)
+        except CameraInfoError as exc:
+            raise NeuroLocError(f"{dataset.root}: {exc}") from None
         self.spacing = options.spacing_m or keyframe_spacing(
             dataset.positions(), [f.sequence for f in dataset.frames]
         )
