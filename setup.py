@@ -19,7 +19,10 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", _files("config", "*.yaml") + _files("config", "*.rviz")),
+        (
+            f"share/{PACKAGE}/config",
+            _files("config", "*.yaml") + _files("config", "*.rviz") + _files("config", "*.xml"),
+        ),
         (f"share/{PACKAGE}/launch", _files("launch", "*.launch.py")),
         (f"share/{PACKAGE}/models", _files("models", "*.pt") + _files("models", "*.map")),
         (f"share/{PACKAGE}/bags/demo", _files("bags/demo")),

@@ -6,8 +6,14 @@
 `image` remaps the node's `image` input; `image/compressed` follows it (the node derives it from
 the resolved `image` name). With autostart false the node waits for a lifecycle manager, e.g. nav2's
 with bond_timeout 0.0 (this node has no bond; README "Wiring into nav2").
+
+The node's middleware reads the installed config/fastdds_images.xml (a shared-memory segment that
+holds raw camera images; docs/node.md) unless FASTRTPS_DEFAULT_PROFILES_FILE or
+FASTDDS_DEFAULT_PROFILES_FILE is already set. The camera driver's process needs it too: export the
+same variable where it starts.
 """
 
+import os
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
@@ -17,6 +23,17 @@ from launch_ros.actions import LifecycleNode
 from launch_ros.parameter_descriptions import ParameterValue
 
 from launch import LaunchDescription
+
+# Fast DDS 2.x (ROS 2 Jazzy) reads the first, 3.x the second.
+DDS_PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+def dds_profile_environment(share: Path) -> dict[str, str]:
+    """The shipped Fast DDS profile for the node, unless the user named a profiles file of their own."""
+    profile = share / "config" / "fastdds_images.xml"
+    if any(os.environ.get(name) for name in DDS_PROFILE_VARIABLES) or not profile.is_file():
+        return {}
+    return dict.fromkeys(DDS_PROFILE_VARIABLES, str(profile))
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -46,6 +63,7 @@ def generate_launch_description() -> LaunchDescription:
                     },
                 ],
                 remappings=[("image", LaunchConfiguration("image"))],
+                additional_env=dds_profile_environment(share),
             ),
         ]
     )

@@ -7,11 +7,16 @@ a name of its own (neuroloc_replay_<pid>), so only its poses are read, never ano
 on /neuroloc/pose. Its poses on /<name>/pose and grid cells on /<name>/grid_cell (with --no-start,
 the running node's /neuroloc/...) are matched to the images on header stamps; the report is
 bag-eval's (`bag_scoring.write_outputs`) plus per-frame latency_ms and, in report.json's meta and
-live.json, latency p50/p90/max, drop rate and input/output rates.
+live.json, latency p50/p90/max, drop rate and input/output rates, and the images the node received
+(its /diagnostics `received`) against those sent: `transport_lost` never reached the node (lost in
+the middleware), `node_dropped` reached it and were replaced by newer ones before inference.
 
 ROS isolation: a node started here runs on ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE from
 the environment when they are set, else on a domain of its own (10 + pid % 90) with LOCALHOST
 discovery. --no-start keeps the environment as it is, so that the running node is reachable.
+Both the node started here and this process read the shipped Fast DDS profile
+(config/fastdds_images.xml, a shared-memory segment that holds raw images) unless
+FASTRTPS_DEFAULT_PROFILES_FILE names another (`ros_client.dds_environment`).
 """
 
 from __future__ import annotations
@@ -45,7 +50,14 @@ from neuroloc_ros.gridspec import GridSpec
 from neuroloc_ros.modelfile.site_map import read_site_map
 from neuroloc_ros.node import heap
 from neuroloc_ros.node.gating import GateSettings
-from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
+from neuroloc_ros.ros_client import (
+    NodeProcess,
+    RosClient,
+    dds_profile_in,
+    isolated_environment,
+    node_command,
+    transport_counts,
+)
 from neuroloc_ros.sitemap.localize import Refiner
 from neuroloc_ros.sitemap.pipeline import check_site_map, resolve_map_path
 from neuroloc_ros.sitemap.thumbnails import thumbnail
@@ -143,6 +155,15 @@ class LiveClient(RosClient):
         self.unrefined = self.node.create_subscription(
             PoseStamped, f"{outputs}/pose_unrefined", self._on_unrefined, reliable
         )
+        self.node_name = node_name
+        self.watch_diagnostics()  # the node's `received`: what reached it of what was sent
+
+    def counters(self) -> dict[str, str] | None:
+        """The node's counters from a /diagnostics report sent from now on (None: it sends none)."""
+        try:
+            return self.node_counters(self.node_name, newer_than=time.monotonic())
+        except NeuroLocError:
+            return None
 
     def _on_unrefined(self, msg: Any) -> None:
         p, q = msg.pose.position, msg.pose.orientation
@@ -278,6 +299,21 @@ def live_statistics(sent: list[Sent], received: Received) -> dict[str, Any]:
         "latency_p90_ms": float(np.percentile(ms, 90)) if len(ms) else None,
         "latency_max_ms": float(ms.max()) if len(ms) else None,
     }
+
+
+def transport_statistics(
+    sent: int, before: dict[str, str] | None, after: dict[str, str] | None
+) -> dict[str, Any]:
+    """received, transport_lost / transport_loss and node_dropped / node_rejected (`transport_counts`).
+
+    None each when the node sent no /diagnostics to count with.
+    """
+    if before is None or after is None:
+        keys = ("received", "transport_lost", "transport_loss", "node_dropped", "node_rejected")
+        return dict.fromkeys(keys)
+    counts = transport_counts(sent, before, after)
+    del counts["sent"]
+    return counts
 
 
 def served_frames(
@@ -468,6 +504,7 @@ def replay(
         client = LiveClient(domain, image_topic, compressed, camera_info, node_name)
         LOG.info("waiting for neuroloc_node (domain %d) to serve %s ...", domain, image_topic)
         wait_connected(client, node, START_TIMEOUT_S)
+        before = client.counters()
         bar = tqdm(total=total, desc="replay", unit="img", file=sys.stderr, disable=not progress)
 
         def on_sent(served: int) -> None:
@@ -480,6 +517,7 @@ def replay(
                 drain(client, sent)
         finally:
             bar.close()
+        after = client.counters() if before is not None else None
     finally:
         if client is not None:
             client.close()
@@ -492,6 +530,8 @@ def replay(
     live = live_statistics(sent, client.received)
     live.update({"rate": rate, "lossless": lossless, "node_started": start_node, "node_exit_code": exit_code})
     live["ros_domain_id"] = domain
+    live |= transport_statistics(len(sent), before, after)
+    live["dds_profile"] = dds_profile_in(env if start_node else os.environ)
     if compare_in_process and start_node and live["served"]:
         served = {s.stamp_ns for s in sent if s.stamp_ns in client.received.poses}
         local = np.array(
@@ -547,6 +587,12 @@ def format_live(live: dict[str, Any]) -> str:
         f"p50 {number('latency_p50_ms', ' ms')}, p90 {number('latency_p90_ms', ' ms')}, "
         f"max {number('latency_max_ms', ' ms')}"
     )
+    if live.get("received") is not None:
+        line += (
+            f"\ntransport: {live['received']}/{live['sent']} images reached the node (lost before it "
+            f"{live['transport_lost']}, {100 * live['transport_loss']:.1f}%; Fast DDS profile "
+            f"{live.get('dds_profile') or 'none'}); the node dropped {live['node_dropped']} for newer ones"
+        )
     if "in_process_p50_ms" in live:
         line += (
             f"\nin one process, the same frames through the node's model and map: p50 "

@@ -399,8 +399,10 @@ def test_a_full_disk_during_a_write_is_one_line_naming_the_file_and_leaves_nothi
 
 
 def test_sigint_while_the_commands_load_is_one_line_and_exit_130(tmp_path: Path):
+    # A command that outlasts the signal on any machine (a 300-frame render): the SIGINT lands while
+    # build_parser imports the command modules, or in the command; either way one line, exit 130.
     proc = subprocess.Popen(
-        [str(BIN / "neuroloc"), "map", "info", str(tmp_path / "none.map")],
+        [str(BIN / "neuroloc"), "synth", str(tmp_path / "scene"), "--frames", "300"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -410,5 +412,6 @@ def test_sigint_while_the_commands_load_is_one_line_and_exit_130(tmp_path: Path)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
-    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert "Traceback" not in stderr
+    lines = [line for line in stderr.replace("\r", "\n").splitlines() if line.strip() and "%|" not in line]
     assert lines == ["neuroloc: interrupted"], stderr

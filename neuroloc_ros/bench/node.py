@@ -11,6 +11,15 @@ This process plays one 640 x 480 rgb8 image into the node's `image` topic and mo
 With `--map SITE.map` the node's phases run twice, NeuroLoc alone (map_path none) and refined
 against the map, on the first image of `--bag` (default: the bundled demo bag, 640 x 480), and
 both are printed ("refined" in the JSON).
+
+Every phase counts the frames sent against the frames the node received (its /diagnostics
+`received`): what is lost in the middleware (`transport_lost`) is reported apart from the node's
+own drops (`node_dropped`, newer frames replacing one it had not started). `--raw 640x480,1280x720`
+(the default) then plays raw rgb8 frames of each size at `--raw-hz` (10 Hz), best effort, into a
+node of its own: sent, received, transport loss, node drops and latency per size ("raw" in the
+JSON). Both processes read the shipped Fast DDS profile (config/fastdds_images.xml) unless
+FASTRTPS_DEFAULT_PROFILES_FILE is set; `--dds-profile PATH` names another, `--no-dds-profile`
+runs on Fast DDS's defaults, for comparison.
 """
 
 from __future__ import annotations
@@ -34,7 +43,17 @@ from neuroloc_ros.bench.machine import bench_json
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.node import heap
 from neuroloc_ros.resources import bundled
-from neuroloc_ros.ros_client import NodeProcess, RosClient, isolated_environment, node_command
+from neuroloc_ros.ros_client import (
+    NODE_NAME,
+    SHIPPED,
+    DdsProfile,
+    ImagePlayer,
+    NodeProcess,
+    dds_profile_in,
+    isolated_environment,
+    node_command,
+    transport_counts,
+)
 
 LATENCY_HZ = 5.0
 DEFAULT_IMAGE = (
@@ -47,6 +66,9 @@ START_TIMEOUT_S = 180.0
 WARM_UP_RUNS = 10
 # Flood input rate = this many times the bare model's rate (10..100 Hz): a frame always waits.
 FLOOD_FACTOR = 2.5
+RAW_SIZES = "640x480,1280x720"
+RAW_HZ = 10.0
+RAW_FRAMES = 100
 
 
 def bench_image() -> np.ndarray:
@@ -111,69 +133,33 @@ class BareModel:
         return statistics.median(self.times)
 
 
-class PoseMonitor(RosClient):
-    """The bench's side: an image publisher and a ~/pose subscriber noting arrival latencies."""
+class PoseMonitor(ImagePlayer):
+    """The bench's side: an image publisher (best effort, depth 1) and a ~/pose subscriber (latencies)."""
 
-    def __init__(self, domain: int) -> None:
-        from geometry_msgs.msg import PoseStamped
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Image
-
-        super().__init__("neuroloc_bench", domain)
-        self.publisher = self.node.create_publisher(
-            Image, "image", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+    def __init__(self, domain: int, dds_profile: DdsProfile = SHIPPED) -> None:
+        super().__init__(
+            "neuroloc_bench", domain, image_topic="image", node=NODE_NAME, dds_profile=dds_profile
         )
-        self.arrivals: list[tuple[float, float]] = []  # (monotonic arrival, latency s)
-        self.node.create_subscription(
-            PoseStamped,
-            bags.POSE_TOPIC,
-            self._on_pose,
-            QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
-        )
-        self.msg = Image()
 
-    def _on_pose(self, pose: Any) -> None:
-        now = time.time()
-        stamp = pose.header.stamp.sec + 1e-9 * pose.header.stamp.nanosec
-        self.arrivals.append((time.monotonic(), now - stamp))
-
-    def set_image(self, rgb: np.ndarray) -> None:
-        """Use `rgb` as the rgb8 image that `send` publishes."""
-        from msg_adapters.image import rgb_to_image
-
-        step, data = rgb_to_image(rgb, "rgb8")
-        self.msg.height, self.msg.width, self.msg.encoding, self.msg.step = *rgb.shape[:2], "rgb8", step
-        self.msg.data = data
-        self.msg.header.frame_id = "camera"
-
-    def send(self) -> None:
-        """Publish the image stamped with the current system time."""
-        now = time.time()
-        self.msg.header.stamp.sec, self.msg.header.stamp.nanosec = int(now), int((now % 1.0) * 1e9)
-        self.publisher.publish(self.msg)
-
-    def play(self, hz: float, seconds: float, label: str) -> None:
-        """Publish at `hz` for `seconds` (fresh stamp each time), with a progress bar."""
+    def play_counted(self, hz: float, seconds: float, label: str) -> dict[str, Any]:
+        """Publish at `hz` for `seconds` with a progress bar; sent against the node's counters."""
         count = int(hz * seconds)
-        start = time.monotonic()
-        for k in tqdm(range(count), desc=label, unit="frame", file=sys.stderr, leave=False):
-            time.sleep(max(0.0, start + k / hz - time.monotonic()))
-            self.send()
+        before = self.node_counters(newer_than=time.monotonic())
+        with tqdm(total=count, desc=label, unit="frame", file=sys.stderr, leave=False) as bar:
+            self.play(hz, count, lambda: bar.update(1))
+        return {"count": count, "before": before}
+
+    def counted(self, played: dict[str, Any]) -> dict[str, Any]:
+        """`transport_counts` of a `play_counted`, from a /diagnostics report sent from now on."""
+        return transport_counts(
+            played["count"], played["before"], self.node_counters(newer_than=time.monotonic())
+        )
 
 
 def _warm_up(monitor: PoseMonitor, proc: NodeProcess) -> None:
     """Feed the node until it has served WARM_UP_RUNS poses; fail if it exits or never answers."""
-    deadline = time.monotonic() + START_TIMEOUT_S
-    with tqdm(total=WARM_UP_RUNS, desc="node warm-up", file=sys.stderr, leave=False) as bar:
-        while len(monitor.arrivals) < WARM_UP_RUNS:
-            proc.check_alive()
-            if time.monotonic() > deadline:
-                raise NeuroLocError(
-                    f"neuroloc_node served no {WARM_UP_RUNS} poses in {START_TIMEOUT_S:.0f} s"
-                )
-            monitor.send()
-            time.sleep(0.2)
-            bar.update(len(monitor.arrivals) - bar.n)
+    with tqdm(total=WARM_UP_RUNS, desc="node warm-up", file=sys.stderr, leave=False):
+        monitor.warm_up(proc, WARM_UP_RUNS, START_TIMEOUT_S)
 
 
 def node_timings(
@@ -186,30 +172,40 @@ def node_timings(
     flood_hz: float,
     flood_s: float,
     site_map: Path | None = None,
-) -> tuple[dict[str, float], np.ndarray]:
-    """Latency summary and every latency (ms) at 5 Hz, and the sustained rate under a flood."""
+    dds_profile: DdsProfile = SHIPPED,
+) -> tuple[dict[str, Any], np.ndarray]:
+    """Latency summary and every latency (ms) at 5 Hz, and the sustained rate under a flood.
+
+    Each phase's frames are counted against the node's `received` (`latency_transport`,
+    `flood_transport`: sent, received, transport loss, node drops).
+    """
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     params = {"model_path": model, "num_threads": threads, "map_path": site_map or "none"}
     # The bench measures latency: the gate (which holds back unverified poses) is off.
     params |= {"min_confidence": 0.0, "max_jump_m": 0.0, "max_jump_deg": 0.0}
-    proc = NodeProcess(node_command(params), isolated_environment(domain))
-    monitor = PoseMonitor(domain)
+    proc = NodeProcess(node_command(params), isolated_environment(domain, dds_profile))
+    monitor = PoseMonitor(domain, dds_profile)
     try:
         monitor.set_image(rgb)
         _warm_up(monitor, proc)
         time.sleep(1.0)
         monitor.arrivals.clear()
         with heap.settled():  # this process's full collections off the arrival times
-            monitor.play(LATENCY_HZ, frames / LATENCY_HZ, f"latency at {LATENCY_HZ:g} Hz")
+            played = monitor.play_counted(LATENCY_HZ, frames / LATENCY_HZ, f"latency at {LATENCY_HZ:g} Hz")
             time.sleep(2.0)
-            latencies = np.array([lat for _, lat in monitor.arrivals]) * 1e3
+            latency_transport = monitor.counted(played)
+            latencies = np.array([lat for _, lat, _ in monitor.arrivals]) * 1e3
             if len(latencies) == 0:
-                raise NeuroLocError("neuroloc_node served no frame at 5 Hz")
+                raise NeuroLocError(
+                    f"neuroloc_node served no frame at 5 Hz ({_loss_words(latency_transport)})"
+                )
             monitor.arrivals.clear()
             start = time.monotonic()
-            monitor.play(flood_hz, flood_s, f"flood at {flood_hz:.0f} Hz")
+            played = monitor.play_counted(flood_hz, flood_s, f"flood at {flood_hz:.0f} Hz")
             end = time.monotonic()
-        counted = [t for t, _ in monitor.arrivals if start + 1.0 <= t <= end]
+        counted = [t for t, _, _ in monitor.arrivals if start + 1.0 <= t <= end]
+        time.sleep(1.0)
+        flood_transport = monitor.counted(played)
     finally:
         monitor.close()
         proc.stop()
@@ -218,10 +214,75 @@ def node_timings(
         "latency_ms_p90": float(np.percentile(latencies, 90)),
         "latency_ms_max": float(latencies.max()),
         "latency_frames": len(latencies),
+        "latency_transport": latency_transport,
         "sustained_hz": len(counted) / max(end - start - 1.0, 1e-6),
         "flood_hz": flood_hz,
+        "flood_transport": flood_transport,
     }
     return summary, latencies
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """'640x480,1280x720' -> [(640, 480), (1280, 720)]; 'none' or '' -> []."""
+    if text.strip().lower() in {"", "none"}:
+        return []
+    sizes = []
+    for item in text.split(","):
+        try:
+            width, height = (int(v) for v in item.lower().strip().split("x"))
+        except ValueError:
+            raise NeuroLocError(f"--raw: {item!r} is not WIDTHxHEIGHT (e.g. 640x480)") from None
+        if not (16 <= width <= 7680 and 16 <= height <= 4320):
+            raise NeuroLocError(f"--raw: {item!r} is outside 16x16 .. 7680x4320")
+        sizes.append((width, height))
+    return sizes
+
+
+def raw_transport(
+    model: Path,
+    rgb: np.ndarray,
+    domain: int,
+    sizes: list[tuple[int, int]],
+    *,
+    threads: int,
+    hz: float = RAW_HZ,
+    frames: int = RAW_FRAMES,
+    dds_profile: DdsProfile = SHIPPED,
+) -> list[dict[str, Any]]:
+    """Raw rgb8 frames of each size at `hz`, best effort, into a node of its own: one row per size."""
+    import cv2
+
+    if not sizes:
+        return []
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    params = {"model_path": model, "num_threads": threads, "map_path": "none"}
+    params |= {"min_confidence": 0.0, "max_jump_m": 0.0, "max_jump_deg": 0.0}
+    proc = NodeProcess(node_command(params), isolated_environment(domain, dds_profile))
+    player = PoseMonitor(domain, dds_profile)
+    rows = []
+    try:
+        # A small frame first: discovery and the model's warm-up, not counted.
+        player.set_image(cv2.resize(rgb, (160, 120)))
+        with tqdm(total=WARM_UP_RUNS, desc="raw: node warm-up", file=sys.stderr, leave=False):
+            player.warm_up(proc, WARM_UP_RUNS, START_TIMEOUT_S)
+        for width, height in sizes:
+            frame = np.ascontiguousarray(cv2.resize(rgb, (width, height)))
+            label = f"raw {width}x{height} at {hz:g} Hz"
+            with tqdm(total=frames, desc=label, unit="frame", file=sys.stderr, leave=False) as bar:
+                row = player.measure(frame, hz, frames, lambda: bar.update(1))
+            proc.check_alive()
+            rows.append(row)
+    finally:
+        player.close()
+        proc.stop()
+    return rows
+
+
+def _loss_words(t: dict[str, Any]) -> str:
+    return (
+        f"sent {t['sent']}, node received {t['received']}: transport lost {t['transport_lost']} "
+        f"({100 * t['transport_loss']:.1f}%), node dropped {t['node_dropped']}"
+    )
 
 
 def plot(path: Path, latencies: np.ndarray, result: dict[str, Any]) -> None:
@@ -247,30 +308,52 @@ def plot(path: Path, latencies: np.ndarray, result: dict[str, Any]) -> None:
     plt.close(fig)
 
 
+def _bench_model(args: argparse.Namespace, tmp: Path) -> Path:
+    """--model, or an untrained ResNet34 (D 2048, 256 px) exported into `tmp`."""
+    if args.model is None:
+        from neuroloc_ros.modelfile.build import export_untrained
+
+        print("exporting an untrained ResNet34 D=2048 input-256 model ...", file=sys.stderr)
+        return export_untrained(tmp / "model.pt", backbone="resnet34", feat_dim=2048, input_size=256)
+    if not Path(args.model).is_file():
+        raise NeuroLocError(f"{args.model}: no such model file")
+    return Path(args.model)
+
+
 def _cmd(args: argparse.Namespace) -> int:
     if args.threads < 1:  # the node's 0 (probe at load) would leave the bare model no count to match
         raise NeuroLocError(f"bench node: --threads must be at least 1, got {args.threads}")
+    if not (0.1 <= args.raw_hz <= 1000.0) or args.raw_frames < 1:
+        raise NeuroLocError("bench node: --raw-hz must be within 0.1..1000 and --raw-frames at least 1")
+    sizes = parse_sizes(args.raw)
+    if args.raw_only and not sizes:
+        raise NeuroLocError("bench node: --raw-only needs sizes in --raw")
+    profile: DdsProfile = None if args.no_dds_profile else (args.dds_profile or SHIPPED)
     rgb = bench_image() if args.map is None else first_bag_image(args.bag or bundled("bags/demo"))
     domain = args.domain_id if args.domain_id is not None else 150 + os.getpid() % 80
-    with tempfile.TemporaryDirectory(prefix="neuroloc_bench_node_") as tmp:
-        model = args.model
-        if model is None:
-            from neuroloc_ros.modelfile.build import export_untrained
 
-            print("exporting an untrained ResNet34 D=2048 input-256 model ...", file=sys.stderr)
-            model = export_untrained(
-                Path(tmp) / "model.pt", backbone="resnet34", feat_dim=2048, input_size=256
-            )
-        elif not Path(model).is_file():
-            raise NeuroLocError(f"{model}: no such model file")
+    def raw_rows(model: Path) -> list[dict[str, Any]]:
+        kwargs = {"threads": args.threads, "hz": args.raw_hz, "frames": args.raw_frames}
+        return raw_transport(model, rgb, domain, sizes, dds_profile=profile, **kwargs)
+
+    result: dict[str, Any] = {"dds_profile": dds_profile_in(isolated_environment(domain, profile))}
+    result["model"] = str(args.model) if args.model else "untrained resnet34 D=2048 input 256"
+    if args.raw_only:
+        with tempfile.TemporaryDirectory(prefix="neuroloc_bench_node_") as tmp:
+            result["raw"] = raw_rows(_bench_model(args, Path(tmp)))
+        lines = [f"model: {result['model']}", *_raw_lines(result)]
+        print(bench_json(result, indent=2) if args.json else "\n".join(lines))
+        return 0
+    with tempfile.TemporaryDirectory(prefix="neuroloc_bench_node_") as tmp:
+        model = _bench_model(args, Path(tmp))
         # Bare-model runs before and after the node's phases, so that load drift hits both sides.
-        bare = BareModel(Path(model), rgb, args.threads)
+        bare = BareModel(model, rgb, args.threads)
         bare.sample(args.rounds // 2)
         flood_hz = min(100.0, max(10.0, FLOOD_FACTOR * 1000.0 / bare.median_ms))
         maps = [None] if args.map is None else [None, Path(args.map)]
         phases = [
             node_timings(
-                Path(model),
+                model,
                 rgb,
                 domain,
                 threads=args.threads,
@@ -278,17 +361,18 @@ def _cmd(args: argparse.Namespace) -> int:
                 flood_hz=flood_hz,
                 flood_s=args.flood_s,
                 site_map=site_map,
+                dds_profile=profile,
             )
             for site_map in maps
         ]
         (node, latencies), refined = phases[0], (phases[1][0] if len(phases) > 1 else None)
         bare.sample(args.rounds - args.rounds // 2)
+        result["raw"] = raw_rows(model)
     model_ms = bare.median_ms
-    result: dict[str, Any] = {**node, "model_ms": model_ms, "convert_ms": convert_ms(rgb)}
+    result |= {**node, "model_ms": model_ms, "convert_ms": convert_ms(rgb)}
     result["rate_ratio"] = node["sustained_hz"] * model_ms / 1000.0
     if refined is not None:
         result["refined"] = {**refined, "site_map": str(args.map)}
-    result["model"] = str(args.model) if args.model else "untrained resnet34 D=2048 input 256"
     if args.plot:
         plot(args.plot, latencies, result)
         print(f"wrote {args.plot}", file=sys.stderr)
@@ -297,6 +381,28 @@ def _cmd(args: argparse.Namespace) -> int:
     else:
         print(_table(result))
     return 0
+
+
+def _raw_lines(result: dict[str, Any]) -> list[str]:
+    raw, profile = result.get("raw", []), result.get("dds_profile")
+    if not raw:
+        return []
+    lines = [
+        f"raw rgb8 frames, best effort, same host (Fast DDS profile: {profile or 'none, the defaults'}):"
+    ]
+    for r in raw:
+        latency = (
+            "no pose"
+            if r["latency_ms_p50"] is None
+            else f"p50 {r['latency_ms_p50']:.1f}  p90 {r['latency_ms_p90']:.1f}  "
+            f"max {r['latency_ms_max']:.1f} ms"
+        )
+        lines.append(
+            f"  {r['size']:>9} at {r['hz']:g} Hz  sent {r['sent']}  received {r['received']}  "
+            f"transport loss {r['transport_lost']} ({100 * r['transport_loss']:.1f}%; goal <= 1%)  "
+            f"node dropped {r['node_dropped']}  latency {latency}"
+        )
+    return lines
 
 
 def _table(r: dict[str, Any]) -> str:
@@ -308,9 +414,12 @@ def _table(r: dict[str, Any]) -> str:
             f"latency at 5 Hz         p50 {r['latency_ms_p50']:.1f}  p90 {r['latency_ms_p90']:.1f}  "
             f"max {r['latency_ms_max']:.1f} ms ({r['latency_frames']} frames; "
             f"p50 - model_ms = {r['latency_ms_p50'] - r['model_ms']:.1f} ms, goal <= 10)",
+            f"  frames at 5 Hz        {_loss_words(r['latency_transport'])}",
             f"sustained under flood   {r['sustained_hz']:8.2f} Hz (input {r['flood_hz']:.0f} Hz)",
+            f"  frames in the flood   {_loss_words(r['flood_transport'])}",
             f"rate_ratio              {r['rate_ratio']:8.3f} (sustained_hz x model_ms / 1000; goal >= 0.9)",
             *_refined_lines(r.get("refined")),
+            *_raw_lines(r),
         ]
     )
 
@@ -347,5 +456,29 @@ def register(benches: argparse._SubParsersAction) -> None:
     p.add_argument("--bag", type=Path, help="with --map: the bag whose first image is played (demo bag)")
     p.add_argument(
         "--domain-id", type=ros_domain_id, help="ROS_DOMAIN_ID for the run (default 150 + pid %% 80)"
+    )
+    p.add_argument(
+        "--raw",
+        default=RAW_SIZES,
+        metavar="WxH,...",
+        help="raw rgb8 frame sizes played into the node at --raw-hz, best effort "
+        f"('none': skip; default {RAW_SIZES})",
+    )
+    p.add_argument(
+        "--raw-hz", type=float, default=RAW_HZ, help=f"rate of the raw frames (default {RAW_HZ:g})"
+    )
+    p.add_argument(
+        "--raw-frames", type=int, default=RAW_FRAMES, help=f"raw frames per size (default {RAW_FRAMES})"
+    )
+    p.add_argument("--raw-only", action="store_true", help="only the raw-frame transport rows")
+    profile = p.add_mutually_exclusive_group()
+    profile.add_argument(
+        "--dds-profile",
+        type=Path,
+        help="Fast DDS profiles file of both processes (default: config/fastdds_images.xml unless "
+        "FASTRTPS_DEFAULT_PROFILES_FILE is set)",
+    )
+    profile.add_argument(
+        "--no-dds-profile", action="store_true", help="Fast DDS's defaults in both processes (for comparison)"
     )
     p.set_defaults(func=_cmd)
