@@ -249,6 +249,14 @@ class PoseDataset:
         }
 
 
+def check_split_options(where: Path, holdout: int, downscale: int = 1) -> None:
+    """One line naming `where` unless --holdout is at least 2 and --downscale at least 1."""
+    if holdout < 2:
+        raise NeuroLocError(f"{where}: --holdout must be at least 2, got {holdout}")
+    if downscale < 1:
+        raise NeuroLocError(f"{where}: --downscale must be at least 1, got {downscale}")
+
+
 def read_lines(path: Path) -> list[tuple[int, str]]:
     """(line number, stripped text) of a text file's lines, without blank lines and `#` comments."""
     if not path.is_file():

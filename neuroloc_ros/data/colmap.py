@@ -32,7 +32,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters.camera import CameraInfoError, Distortion, PinholeCamera, check_distortion
-from neuroloc_ros.data.base import NOMINAL_FRAME_NS, Frame, PoseDataset, make_frame, rotation_to_quat
+from neuroloc_ros.data.base import (
+    NOMINAL_FRAME_NS,
+    Frame,
+    PoseDataset,
+    check_split_options,
+    make_frame,
+    rotation_to_quat,
+)
 from neuroloc_ros.errors import NeuroLocError
 
 __all__ = [
@@ -175,8 +182,7 @@ def load(
 ) -> PoseDataset:
     """Frames of the COLMAP model under `root` with the images of `colmap_images` (or found)."""
     model = find_model(root)
-    if holdout < 2:
-        raise NeuroLocError(f"{model}: --holdout must be at least 2, got {holdout}")
+    check_split_options(model, holdout)
     folder = find_images(root, model, colmap_images)
     reconstruction = read_reconstruction(model)
     registered = sorted(

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from neuroloc_ros.data.base import (
     NOMINAL_FRAME_NS,
     PoseDataset,
+    check_split_options,
     image_scale,
     image_size,
     make_frame,
@@ -86,10 +87,7 @@ def _scale(path: Path, hwf_N3: NDArray[np.float64], size: tuple[int, int]) -> tu
 def load(root: Path, split: str, *, holdout: int = DEFAULT_HOLDOUT, downscale: int = 1) -> PoseDataset:
     """Frames of `root/poses_bounds.npy` and `root/images/` (`images_N/` with `downscale` N)."""
     path = root / "poses_bounds.npy"
-    if holdout < 2:
-        raise NeuroLocError(f"{path}: --holdout must be at least 2, got {holdout}")
-    if downscale < 1:
-        raise NeuroLocError(f"{path}: --downscale must be at least 1, got {downscale}")
+    check_split_options(path, holdout, downscale)
     rows = read_poses_bounds(path)
     images = _image_files(root, downscale)
     if len(rows) != len(images):

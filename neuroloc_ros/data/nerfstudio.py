@@ -33,6 +33,7 @@ from neuroloc_ros.data.base import (
     NOMINAL_FRAME_NS,
     Frame,
     PoseDataset,
+    check_split_options,
     image_scale,
     image_size,
     make_frame,
@@ -255,10 +256,7 @@ def load(
     `downscale` N reads the images from nerfstudio's images_N folder instead of images/.
     """
     json_file = root if root.suffix == ".json" else root / "transforms.json"
-    if holdout < 2:
-        raise NeuroLocError(f"{json_file}: --holdout must be at least 2, got {holdout}")
-    if downscale < 1:
-        raise NeuroLocError(f"{json_file}: --downscale must be at least 1, got {downscale}")
+    check_split_options(json_file, holdout, downscale)
     content = _read_json(json_file)
     parsed = _entries(json_file, content)
     listed = [
