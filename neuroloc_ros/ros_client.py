@@ -174,7 +174,7 @@ class NodeProcess:
         try:
             self.proc = subprocess.Popen(
                 command,
-                env=dict(env) if env is not None else dds_environment(),
+                env=dict(env) if env else dds_environment(),
                 stdout=self._log,
                 stderr=subprocess.STDOUT,
             )
