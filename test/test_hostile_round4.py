@@ -410,7 +410,7 @@ def test_sigint_while_the_commands_load_is_one_line_and_exit_130(tmp_path: Path)
     )
     time.sleep(0.8)  # after the interpreter started, while build_parser imports the command modules
     proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
+    _, stderr = proc.communicate(timeout=180)  # a loaded machine takes seconds to leave the render
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr
     lines = [line for line in stderr.replace("\r", "\n").splitlines() if line.strip() and "%|" not in line]

@@ -231,7 +231,7 @@ def soak(
     return log
 
 
-def windows(log: SoakLog, arrivals: list[tuple[float, float]]) -> list[dict[str, Any]]:
+def windows(log: SoakLog, arrivals: list[tuple[float, float, float]]) -> list[dict[str, Any]]:
     """Per window of the soak: frames sent, poses served, latency p50 / p99 and median RSS."""
     span = log.end - log.start
     count = max(2, math.ceil(span / WINDOW_MAX_S - 1e-9))
@@ -243,7 +243,7 @@ def windows(log: SoakLog, arrivals: list[tuple[float, float]]) -> list[dict[str,
         def inside(t: float, lo: float = lo, hi: float = hi, last: bool = last) -> bool:
             return lo <= t < hi or (last and t >= hi)
 
-        latencies = np.array([lat for t, lat in arrivals if inside(t)]) * 1e3
+        latencies = np.array([lat for t, lat, _ in arrivals if inside(t)]) * 1e3
         rss = [mb for t, mb in log.rss if inside(t) and not math.isnan(mb)]
         sent = [good for t, good in log.sent if inside(t)]
         out.append(
@@ -263,7 +263,10 @@ def windows(log: SoakLog, arrivals: list[tuple[float, float]]) -> list[dict[str,
 
 
 def summary(
-    log: SoakLog, arrivals: list[tuple[float, float]], node_counts: dict[str, int], exit_code: int | None
+    log: SoakLog,
+    arrivals: list[tuple[float, float, float]],
+    node_counts: dict[str, int],
+    exit_code: int | None,
 ) -> dict[str, Any]:
     """The soak's result: windows, RSS growth, p99 drift, counts, crashes and goals."""
     per_window = windows(log, arrivals)
@@ -309,14 +312,14 @@ def summary(
 
 def _sustained_hz(monitor: SoakMonitor) -> float:
     """Poses per second under a flood (after its first second), like `bench node`."""
-    recent = [lat for _, lat in monitor.arrivals[-5:]]
+    recent = [lat for _, lat, _ in monitor.arrivals[-5:]]
     estimate = 1.0 / max(statistics.median(recent), 1e-3)
     flood_hz = min(FLOOD_MAX_HZ, max(FLOOD_MIN_HZ, FLOOD_FACTOR * estimate))
     monitor.arrivals.clear()
     start = time.monotonic()
-    monitor.play(flood_hz, FLOOD_S, f"sustained rate (flood at {flood_hz:.0f} Hz)")
+    monitor.play_counted(flood_hz, FLOOD_S, f"sustained rate (flood at {flood_hz:.0f} Hz)")
     end = time.monotonic()
-    counted = [t for t, _ in monitor.arrivals if start + 1.0 <= t <= end]
+    counted = [t for t, _, _ in monitor.arrivals if start + 1.0 <= t <= end]
     if not counted:
         raise NeuroLocError("neuroloc_node served no frame under the flood")
     return len(counted) / (end - start - 1.0)

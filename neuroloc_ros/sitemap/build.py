@@ -48,7 +48,14 @@ from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.modelfile.contract import file_sha256
 from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.modelfile.site_map import SiteMap
-from neuroloc_ros.sitemap.features import EXTRACTORS, NORMS, LocalFeatures, extract_features, make_extractor
+from neuroloc_ros.sitemap.features import (
+    AUTO,
+    EXTRACTORS,
+    NORMS,
+    LocalFeatures,
+    extract_features,
+    make_extractor,
+)
 from neuroloc_ros.sitemap.geometry import optical_axes
 from neuroloc_ros.sitemap.keyframes import axis_angles_deg, select_keyframes
 from neuroloc_ros.sitemap.localize import RefineOptions, Refiner
@@ -61,7 +68,6 @@ __all__ = ["AUTO", "MapOptions", "build_site_map"]
 
 log = logging.getLogger(__name__)
 
-AUTO = "auto"
 CHI2_3DOF_95 = 7.8147
 MAX_CALIBRATION_FRAMES = 80
 MIN_CALIBRATION_FRAMES = 10

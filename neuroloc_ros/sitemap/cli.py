@@ -13,8 +13,7 @@ from neuroloc_ros.data import add_dataset_arguments
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `neuroloc map`."""
-    from neuroloc_ros.sitemap.build import AUTO
-    from neuroloc_ros.sitemap.features import EXTRACTORS
+    from neuroloc_ros.sitemap.features import AUTO, EXTRACTORS  # no torch: the CLI starts fast
 
     parser = subparsers.add_parser(
         "map",

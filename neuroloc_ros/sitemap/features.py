@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from neuroloc_ros.modelfile.site_map import DESCRIPTOR_BYTES
 
 __all__ = [
+    "AUTO",
     "EXTRACTORS",
     "NORMS",
     "WORKING_LONG_SIDE",
@@ -29,6 +30,8 @@ __all__ = [
 ]
 
 EXTRACTORS = tuple(DESCRIPTOR_BYTES)
+AUTO = "auto"
+"""`map build --feature auto`: each of EXTRACTORS measured on the site's calibration frames (build.py)."""
 NORMS = {"orb": cv2.NORM_HAMMING, "sift": cv2.NORM_L2}
 """The cv2 norm each feature's descriptors are matched by."""
 WORKING_LONG_SIDE = 1024
