@@ -32,7 +32,7 @@ from msg_adapters.camera import PinholeCamera, same_aspect, scaled_camera, undis
 from msg_adapters.pose import quat_to_matrix, rotation_error_deg
 from neuroloc_ros.modelfile.site_map import SiteMap
 from neuroloc_ros.sitemap.features import Extractor, LocalFeatures, extract_features, make_extractor
-from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, pose_from_rvec, project
+from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, pose_from_rvec
 from neuroloc_ros.sitemap.keyframes import nearest_keyframes
 from neuroloc_ros.sitemap.matching import match_descriptors
 from neuroloc_ros.sitemap.scale import LEGACY, MapScale
@@ -427,10 +427,9 @@ class Refiner:
                 f"{limit_deg:.0f} deg) on {len(keep)} inliers over {spread:.0%} of the image",
                 len(keep),
             )
-        residual = (cv2.projectPoints(xyz[keep], rvec, tvec, k, None)[0].reshape(-1, 2) - uv[keep]).reshape(
-            -1
-        )
-        solved = self._covariance(xyz[keep], position, wxyz, k, residual)
+        projected = cv2.projectPoints(xyz[keep], rvec, tvec, k, None)[0].reshape(-1, 2)
+        residual = (projected - uv[keep]).reshape(-1)
+        solved = self._covariance(xyz[keep], position, wxyz, k, (projected, residual))
         if solved is None:
             return fallback("degenerate", "degenerate geometry (the PnP Jacobian is singular)", len(keep))
         covariance, log_focal, log_focal_sigma = solved
@@ -466,7 +465,7 @@ class Refiner:
         position: NDArray[np.float64],
         wxyz: NDArray[np.float64],
         k: NDArray[np.float64],
-        residual: NDArray[np.float64],
+        fit: tuple[NDArray[np.float64], NDArray[np.float64]],
     ) -> tuple[NDArray[np.float64], float, float] | None:
         """The pose's calibrated covariance with the focal length a nuisance, and the focal evidence.
 
@@ -475,10 +474,9 @@ class Refiner:
         7 x 7 one with the FOCAL_TOLERANCE prior on log f, plus the outer product of the pose's own
         step (what a focal length at the inliers' estimate would move the pose by).
         """
+        projected, residual = fit  # the inliers' pixels at the pose found, and their residuals
         jacobian = _world_jacobian(xyz, position, wxyz, k)
-        r_cw, t_cw = camera_from_world(position, wxyz)
-        pixels = project(xyz, r_cw, t_cw, k)[0]
-        focal = (pixels - k[:2, 2]).reshape(-1)
+        focal = (projected - k[:2, 2]).reshape(-1)
         full = np.c_[jacobian, focal]
         information = full.T @ full
         if not np.isfinite(information).all() or np.linalg.cond(information[:6, :6]) > 1e14:
