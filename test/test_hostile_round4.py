@@ -23,6 +23,10 @@ from neuroloc_ros.modelfile.site_map import MAP_FORMAT, _contents_sha256
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+RESTORE_SIGINT_AND_EXEC = (
+    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    "os.execv(sys.argv[1], sys.argv[1:])"
+)
 
 
 def run(*args: str, program: str = "neuroloc", timeout: float = 180) -> subprocess.CompletedProcess:
@@ -401,8 +405,11 @@ def test_a_full_disk_during_a_write_is_one_line_naming_the_file_and_leaves_nothi
 def test_sigint_while_the_commands_load_is_one_line_and_exit_130(tmp_path: Path):
     # A command that outlasts the signal on any machine (a 300-frame render): the SIGINT lands while
     # build_parser imports the command modules, or in the command; either way one line, exit 130.
+    # A suite started in the background (`make test &`) inherits SIGINT ignored, which exec keeps: the
+    # command starts from a shell that sets it back to the default, as a terminal's would have it.
+    command = [str(BIN / "neuroloc"), "synth", str(tmp_path / "scene"), "--frames", "300"]
     proc = subprocess.Popen(
-        [str(BIN / "neuroloc"), "synth", str(tmp_path / "scene"), "--frames", "300"],
+        [sys.executable, "-c", RESTORE_SIGINT_AND_EXEC, *command],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -34,6 +33,7 @@ from neuroloc_ros.modelfile.precision import (
     run_precision,
     stored_precision,
 )
+from neuroloc_ros.modelfile.prediction import Prediction
 from neuroloc_ros.modelfile.reader import ModelFile, model_meta
 from neuroloc_ros.modelfile.torchscript import load_torchscript
 
@@ -63,22 +63,6 @@ class NonFiniteOutputError(NeuroLocError):
     def __init__(self, message: str, frames: list[int]) -> None:
         super().__init__(message)
         self.frames = frames
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """Per-image outputs, always with the batch dimension B.
-
-    covariance and confidence come from models exported with an uncertainty calibration
-    (neuroloc_ros.model.uncertainty); they are None for older files.
-    """
-
-    position: np.ndarray  # (B, 3) float64, metres
-    orientation_wxyz: np.ndarray  # (B, 4) float64, unit, w >= 0
-    grid_center: np.ndarray  # (B, 3) float64, metres
-    grid_index: np.ndarray  # (B,) int64
-    covariance: np.ndarray | None = None  # (B, 6, 6) float64: x y z (m^2), rotation about map axes (rad^2)
-    confidence: np.ndarray | None = None  # (B,) float64 in [0, 1]
 
 
 class Localizer:

@@ -12,18 +12,21 @@ from __future__ import annotations
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from msg_adapters.camera import PinholeCamera, camera_difference
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.modelfile.localizer import Localizer, Prediction
+from neuroloc_ros.modelfile.prediction import Prediction
 from neuroloc_ros.modelfile.reader import validation_variances
 from neuroloc_ros.modelfile.site_map import MAP_SUFFIX, SiteMap, read_site_map
 from neuroloc_ros.sitemap.localize import FALLBACKS, REFINED, SOURCES, Refinement, RefineOptions, Refiner
 from neuroloc_ros.sitemap.thumbnails import thumbnail
+
+if TYPE_CHECKING:  # the caller loads it: torch is imported by whoever runs a model, not by this module
+    from neuroloc_ros.modelfile.localizer import Localizer
 
 __all__ = [
     "MAP_BESIDE_MODEL",
