@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-fast lint demo bench lock clean
+.PHONY: setup test test-fast coverage lint demo bench lock clean
 
 setup: $(STAMP)
 
@@ -14,16 +14,25 @@ $(STAMP): requirements.lock setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+# pytest-xdist workers; a test module runs whole on one worker (its module fixtures: nodes, maps).
+JOBS ?= 2
+PYTEST := $(PY) -m pytest -q -n $(JOBS) --dist loadfile
+
 test: setup
 	$(PY) -m ruff check .
 	$(PY) -m mypy
-	$(PY) -m pytest -q test
+	$(PYTEST) test
 
-# The fast tier: no DDS, no training (markers `ros` and `train`, see pyproject.toml).
+# The fast tier: no DDS, no training, no structure from motion (markers `ros`, `train`, `slow`).
 test-fast: setup
 	$(PY) -m ruff check .
 	$(PY) -m mypy
-	$(PY) -m pytest -q -m "not ros and not train" test
+	$(PYTEST) -m "not ros and not train and not slow" test
+
+# The whole suite under coverage.py, the processes it starts included (pyproject.toml): build/coverage/.
+coverage: setup
+	rm -rf build/coverage && mkdir -p build/coverage
+	$(PYTEST) --cov --cov-report=term:skip-covered --cov-report=json:build/coverage/coverage.json test
 
 lint: setup
 	$(PY) -m ruff check .

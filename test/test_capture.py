@@ -292,7 +292,10 @@ def test_the_llff_sample_registers_and_matches_its_own_poses(
     horns = sample_data / "llff-horns"
     if not horns.is_dir():
         pytest.skip(f"real sample {horns} not found (see ../shared/data/README.md)")
-    code, summary = capture(capsys, str(horns / "images"), str(tmp_path / "horns"))
+    # 2,048 SIFT features and sequential matching (the photos' names are in capture order): half the
+    # time of the defaults (8,192, exhaustive), which the synthetic folder above runs
+    fast = ["--max-features", "2048", "--exhaustive-max", "0"]
+    code, summary = capture(capsys, str(horns / "images"), str(tmp_path / "horns"), *fast)
     assert code == 0, summary
     assert isinstance(summary, dict)
     assert summary["registered"] >= 0.95 * 62

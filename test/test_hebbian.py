@@ -72,8 +72,9 @@ def test_memory_stays_finite_and_bounded_over_10000_adversarial_writes_for_every
     g = torch.Generator().manual_seed(0)
     # eta = eta_max * sigmoid(raw): from ~0 to the top of the allowed range (0, 1]
     for eta_max, raw in ((1e-4, -20.0), (0.1, 0.0), (1.0, 0.0), (1.0, 30.0)):
-        module = HebbianStorage(D, eta_max=eta_max)
-        module.eta_raw.data.fill_(raw)
+        storage = HebbianStorage(D, eta_max=eta_max)
+        storage.eta_raw.data.fill_(raw)
+        module = torch.jit.script(storage)  # as a model file runs it, online (twice the eager speed)
         with torch.inference_mode():
             for _ in range(10_000 // 500):
                 for f in ADVERSARIAL[kind](g, 500).split(1):

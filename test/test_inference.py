@@ -98,6 +98,7 @@ def test_a_nan_pose_is_never_returned_and_eval_names_the_frame(damaged_models, t
     with pytest.raises(NonFiniteOutputError, match="non-finite pose for image 0") as caught:
         Localizer(nan_model).predict(rgb(2, 40, 50, 3))
     assert caught.value.frames == [0, 1]
+    capsys.readouterr()  # what loading it said went wherever an earlier command in this process left it
     assert (
         main(["eval", str(nan_model), "7scenes", str(synth_scene), "--quiet", "--out", str(tmp_path / "e")])
         == 2
