@@ -2,9 +2,10 @@
 
 import fcntl
 import os
+import shutil
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -99,23 +100,45 @@ def ros_domain_module() -> Iterator[int]:
         yield from _claim_domain(monkeypatch)
 
 
+def made_once(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], object]) -> Path:
+    """The folder `name`, filled by `make(folder)` once per run: by the first pytest-xdist worker that
+    asks (under a file lock), read as it is by the others. Tests only read what is in it."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the run's folder, above every worker's own
+    folder = root / f"once-{name}"
+    with (root / f"once-{name}.lock").open("w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        if not (folder / ".made").exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            make(folder)
+            (folder / ".made").touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An untrained exported model (neuroloc, resnet18, D = 64, 64 x 64 input), made once per session."""
+    """An untrained exported model (neuroloc, resnet18, D = 64, 64 x 64 input), made once per run."""
     from neuroloc_ros.modelfile.build import export_untrained
 
-    out = tmp_path_factory.mktemp("tiny_model") / "tiny.pt"
-    return export_untrained(out, variant="neuroloc", backbone="resnet18", feat_dim=64, input_size=64)
+    def make(folder: Path) -> None:
+        export_untrained(
+            folder / "tiny.pt", variant="neuroloc", backbone="resnet18", feat_dim=64, input_size=64
+        )
+
+    return made_once(tmp_path_factory, "tiny_model", make) / "tiny.pt"
 
 
 @pytest.fixture(scope="session")
 def synth_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small synthetic 7-Scenes layout (seed 3, 12 frames per sequence, 80 x 60), made once per session."""
+    """A small synthetic 7-Scenes layout (seed 3, 12 frames per sequence, 80 x 60), made once per run."""
     from neuroloc_ros.synth.generate import SynthConfig, generate
 
-    out = tmp_path_factory.mktemp("synth_scene") / "scene"
-    generate(SynthConfig(seed=3, frames=12, width=80, height=60), out, progress=False)
-    return out
+    def make(folder: Path) -> None:
+        generate(SynthConfig(seed=3, frames=12, width=80, height=60), folder / "scene", progress=False)
+
+    return made_once(tmp_path_factory, "synth_scene", make) / "scene"
 
 
 @pytest.fixture(scope="session")
@@ -130,29 +153,31 @@ def damaged_models(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -
     from neuroloc_ros.modelfile.contract import METADATA_FILE, seal_metadata, weights_sha256
     from neuroloc_ros.modelfile.reader import read_metadata
 
-    folder = tmp_path_factory.mktemp("damaged")
-    out = {}
-    for name, fix_sha in (("flipped", False), ("nan", True)):
-        module = torch.jit.load(str(tiny_model))
-        with torch.no_grad():
-            if name == "flipped":
-                module.net.position.weight[0, 0] += 1.0
-            else:
-                module.net.position.bias.fill_(float("nan"))
+    def make(folder: Path) -> None:
+        for name, fix_sha in (("flipped", False), ("nan", True)):
+            module = torch.jit.load(str(tiny_model))
+            with torch.no_grad():
+                if name == "flipped":
+                    module.net.position.weight[0, 0] += 1.0
+                else:
+                    module.net.position.bias.fill_(float("nan"))
+            metadata = read_metadata(tiny_model)
+            if fix_sha:
+                metadata["weights_sha256"] = weights_sha256(module.net)
+            torch.jit.save(
+                module, str(folder / f"{name}.pt"), _extra_files={METADATA_FILE: seal_metadata(metadata)}
+            )
         metadata = read_metadata(tiny_model)
-        if fix_sha:
-            metadata["weights_sha256"] = weights_sha256(module.net)
-        out[name] = folder / f"{name}.pt"
-        torch.jit.save(module, str(out[name]), _extra_files={METADATA_FILE: seal_metadata(metadata)})
-    metadata = read_metadata(tiny_model)
-    out["linear"] = folder / "linear.pt"
-    linear = torch.jit.script(torch.nn.Linear(3, 3))
-    torch.jit.save(linear, str(out["linear"]), _extra_files={METADATA_FILE: json.dumps(metadata)})
-    del metadata["input_size"]
-    out["no_input_size"] = folder / "no_input_size.pt"
-    module = torch.jit.load(str(tiny_model))
-    torch.jit.save(module, str(out["no_input_size"]), _extra_files={METADATA_FILE: seal_metadata(metadata)})
-    return out
+        linear = torch.jit.script(torch.nn.Linear(3, 3))
+        torch.jit.save(linear, str(folder / "linear.pt"), _extra_files={METADATA_FILE: json.dumps(metadata)})
+        del metadata["input_size"]
+        module = torch.jit.load(str(tiny_model))
+        torch.jit.save(
+            module, str(folder / "no_input_size.pt"), _extra_files={METADATA_FILE: seal_metadata(metadata)}
+        )
+
+    folder = made_once(tmp_path_factory, "damaged", make)
+    return {name: folder / f"{name}.pt" for name in ("flipped", "nan", "linear", "no_input_size")}
 
 
 @pytest.fixture(scope="session")
@@ -160,17 +185,30 @@ def map_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A rendered room at 320 x 240: two training sequences and one test sequence of 40 frames."""
     from neuroloc_ros.synth.generate import SynthConfig, generate
 
-    out = tmp_path_factory.mktemp("sitemap") / "scene"
-    generate(SynthConfig(seed=4, frames=40, width=320, height=240), out, progress=False)
-    return out
+    def make(folder: Path) -> None:
+        generate(SynthConfig(seed=4, frames=40, width=320, height=240), folder / "scene", progress=False)
+
+    return made_once(tmp_path_factory, "sitemap", make) / "scene"
 
 
 @pytest.fixture(scope="session")
 def built(map_scene: Path, tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     """`neuroloc map build` of map_scene's training split for tiny_model: (map path, its output)."""
-    out = tmp_path_factory.mktemp("maps") / "scene.map"
-    command = [sys.executable, "-m", "neuroloc_ros.cli", "map", "build", "7scenes", str(map_scene)]
-    command += ["--model", str(tiny_model), "-o", str(out), "--quiet", "--feature", "orb"]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
-    assert result.returncode == 0, result.stderr
-    return out, result.stdout
+
+    def make(folder: Path) -> None:
+        command = [sys.executable, "-m", "neuroloc_ros.cli", "map", "build", "7scenes", str(map_scene)]
+        command += [
+            "--model",
+            str(tiny_model),
+            "-o",
+            str(folder / "scene.map"),
+            "--quiet",
+            "--feature",
+            "orb",
+        ]
+        result = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+        assert result.returncode == 0, result.stderr
+        (folder / "output.txt").write_text(result.stdout)
+
+    folder = made_once(tmp_path_factory, "maps", make)
+    return folder / "scene.map", (folder / "output.txt").read_text()

@@ -144,7 +144,8 @@ def test_sigint_while_a_checkpoint_is_written_exits_130_and_keeps_it_whole(synth
     from neuroloc_ros.checkpoint import load_checkpoint
 
     out = tmp_path / "run"
-    args = ["train", "7scenes", str(synth_scene), "--backbone", "resnet34", "--feat-dim", "64"]
+    # resnet18: a checkpoint of ~140 MB, whose write outlasts the 1 ms poll below many times over
+    args = ["train", "7scenes", str(synth_scene), "--backbone", "resnet18", "--feat-dim", "64"]
     args += ["--input-size", "32", "--batch-size", "8", "--epochs", "200", "--out", str(out), "--quiet"]
     args += ["--set", "num_workers=0", "--set", "validation=none"]
     proc = subprocess.Popen(

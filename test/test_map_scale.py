@@ -4,11 +4,11 @@ capture calibrates on folds when its tail is short; `--feature auto` keeps the f
 calibration frames measure best; a lens's distortion is undone before triangulation and PnP; a live
 image at another resolution scales K; maps without a scale load with one line."""
 
+import contextlib
+import io
 import json
 import logging
 import shutil
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from msg_adapters.camera import Distortion, PinholeCamera, undistort_points
+from neuroloc_ros.cli import main
 from neuroloc_ros.data import open_dataset
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.modelfile import site_map as contract
@@ -26,17 +27,18 @@ from neuroloc_ros.sitemap.localize import Refiner
 from neuroloc_ros.sitemap.scale import LEGACY
 from neuroloc_ros.synth.generate import SynthConfig, generate
 
-NEUROLOC = [sys.executable, "-m", "neuroloc_ros.cli"]
 OPENGL = np.diag([1.0, -1.0, -1.0])
 LENS = Distortion("opencv", (-0.25, 0.06, 0.0, 0.0))
 
 
-def run(*args: object) -> subprocess.CompletedProcess:
-    result = subprocess.run(
-        [*NEUROLOC, *map(str, args)], capture_output=True, text=True, timeout=900, check=False
-    )
-    assert result.returncode == 0, result.stderr
-    return result
+def run(*args: object) -> str:
+    """`neuroloc ARGS` as the console script runs it, in this process (no second torch start-up); its
+    stdout. Anything but exit 0 fails with what it wrote to stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(arg) for arg in args])
+    assert code == 0, err.getvalue()
+    return out.getvalue()
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -135,7 +137,7 @@ def two_scales(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[fl
         lines = (folder / "eval" / "per_frame.csv").read_text().splitlines()
         header = lines[0].split(",")
         rows = [dict(zip(header, line.split(","), strict=True)) for line in lines[1:]]
-        results[scale] = {"map": read_site_map(folder / "model.map"), "rows": rows, "output": built.stdout}
+        results[scale] = {"map": read_site_map(folder / "model.map"), "rows": rows, "output": built}
     return results
 
 
