@@ -21,16 +21,19 @@ $(STAMP): requirements.lock setup.py setup.cfg package.xml
 JOBS ?= 2
 PYTEST := $(PY) -m pytest -q -n $(JOBS) --dist loadfile
 
+# mypy (20 s on one core) runs beside pytest, whose workers wait on nodes and processes part of the
+# time; its report follows pytest's, and either failing fails the target.
+MYPY_BESIDE = mkdir -p build; { $(PY) -m mypy > build/mypy.txt 2>&1; echo $$? > build/mypy.rc; } &
+MYPY_RESULT = tests=$$?; wait; cat build/mypy.txt; [ $$tests -eq 0 ] && [ "$$(cat build/mypy.rc)" -eq 0 ]
+
 test: setup
 	$(PY) -m ruff check .
-	$(PY) -m mypy
-	$(PYTEST) test
+	$(MYPY_BESIDE) $(PYTEST) test; $(MYPY_RESULT)
 
 # The fast tier: no DDS, no training, no structure from motion (markers `ros`, `train`, `slow`).
 test-fast: setup
 	$(PY) -m ruff check .
-	$(PY) -m mypy
-	$(PYTEST) -m "not ros and not train and not slow" test
+	$(MYPY_BESIDE) $(PYTEST) -m "not ros and not train and not slow" test; $(MYPY_RESULT)
 
 # The whole suite under coverage.py, the processes it starts included (pyproject.toml): build/coverage/.
 coverage: setup

@@ -23,11 +23,32 @@ DOMAIN_LOCKS = Path("/tmp/neuroloc_ros_domains")
 ROS_FIXTURES = frozenset({"ros_domain", "ros_domain_module"})
 
 
+# The longest modules (pytest --durations on a 2-core EPYC), run first: pytest-xdist hands whole
+# modules to whichever worker is free, and a long one handed out last keeps one worker busy alone.
+LONGEST_FIRST = (
+    "test_map_scale.py",
+    "test_hostile_round4.py",
+    "test_hostile_round3.py",
+    "test_cli_errors.py",
+    "test_node_safety.py",
+    "test_node.py",
+    "test_capture.py",
+    "test_replay.py",
+    "test_export.py",
+    "test_bench_model.py",
+    "test_modelfile_hostile.py",
+    "test_onnx.py",
+)
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Mark every test that starts ROS (it claims a domain) as `ros`; `make test-fast` skips them."""
+    """Mark every test that starts ROS (it claims a domain) as `ros`, which `make test-fast` skips;
+    the longest modules first, the others in their order."""
     for item in items:
         if ROS_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.ros)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 def _sample_data_problem() -> tuple[Path, str | None]:

@@ -1,6 +1,7 @@
 """neuroloc_node with a site map, in its own process: refined and fallback frames, their counts in
 /diagnostics, ~/pose_unrefined, the gate on the refined confidence, bad maps at start-up and live."""
 
+import shutil
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,6 +17,7 @@ from neuroloc_ros.data import open_dataset
 GATE_OFF = {"max_jump_m": 0.0, "max_jump_deg": 0.0, "min_confidence": 0.0}
 # tiny_model is untrained: its pose is anywhere, so refinement may move it any distance here.
 ANY_CORRECTION = {"refine_max_correction_m": 1e5, "refine_max_correction_deg": 180.0}
+PROBED = "inference threads, the fewest within 10 % of the fastest at load"
 
 
 @pytest.fixture(scope="module")
@@ -93,6 +95,27 @@ def test_a_live_swap_to_a_damaged_map_is_refused_and_the_old_map_keeps_serving(
     before = int(probe.latest()["refined"])
     probe.pose_for(image_msg(test.load_image(15)))
     probe.diag(lambda d: int(d["refined"]) + int(d["fallback"]) > before, "the old map still refining")
+
+
+def test_a_live_map_swap_keeps_the_loaded_model_and_refines_against_the_new_map(
+    probe, built, map_scene, tmp_path
+):
+    other = tmp_path / "other.map"
+    shutil.copy(built[0], other)
+    probed = probe.proc.output().count(PROBED)  # the model's thread probe: once per load
+    assert probe.set(map_path=str(other))[0].successful
+    wait_until(lambda: f"refining against site map {other}" in probe.proc.output(), what="the new map")
+    assert probe.proc.output().count(PROBED) == probed  # the model serves on, not loaded again
+    assert all(r.successful for r in probe.set(**GATE_OFF, **ANY_CORRECTION))
+    test = open_dataset("7scenes", map_scene, "test")
+    before = int(probe.latest()["refined"])
+    for i in (0, 10, 20, 30):
+        probe.pose_for(image_msg(test.load_image(i)))
+    probe.diag(lambda d: int(d["refined"]) > before, "refined against the new map")
+    # no map: loaded again, its threads probed anew (a map had capped them to leave the feature thread a core)
+    assert probe.set(map_path="none")[0].successful
+    wait_until(lambda: probe.proc.output().count(PROBED) == probed + 1, what="the model probed anew")
+    assert probe.set(map_path=str(built[0]))[0].successful
 
 
 def test_a_bad_map_at_start_up_is_one_line_and_exit_1(ros_domain, tiny_model, built, tmp_path):

@@ -151,7 +151,7 @@ class NeuroLocNode(LifecycleNode):
             return SetParametersResult(successful=False, reason=str(exc))
         changed = {name for name in values if getattr(new, name) != getattr(self.settings, name)}
         if self._model is not None and changed & MODEL_PARAMETERS:
-            model, refusal = self._load_for_swap(new)
+            model, refusal = self._load_for_swap(new, map_only=changed & MODEL_PARAMETERS == {"map_path"})
             if model is None:
                 self.get_logger().error(f"model not swapped, the old one keeps serving: {refusal}")
                 return SetParametersResult(successful=False, reason=f"model not swapped: {refusal}")
@@ -178,15 +178,22 @@ class NeuroLocNode(LifecycleNode):
             self._subscribe()
         return SetParametersResult(successful=True)
 
-    def _load_for_swap(self, settings: NodeSettings) -> tuple[ServingModel | None, str]:
+    def _load_for_swap(
+        self, settings: NodeSettings, *, map_only: bool = False
+    ) -> tuple[ServingModel | None, str]:
         """The model (and map) of `settings`, or None and the one-line reason it cannot serve.
 
+        `map_only`: the serving model keeps serving with the new map (not loaded again), unless
+        the new map is none and the old one capped the model's threads (loaded again, probed anew).
         A refused load leaves its model and map as garbage in reference cycles (the exception's
         frames hold them): they are collected and their memory handed back before the answer.
         """
+        serving, localizer = self._model, None
+        if map_only and serving is not None and (settings.site_map_path() or serving.refined is None):
+            localizer = serving.localizer
         refusal = ""
         try:
-            return load_model(settings, self._load_log), ""
+            return load_model(settings, self._load_log, localizer=localizer), ""
         except NeuroLocError as exc:
             refusal = str(exc)
         except Exception as exc:  # whatever a hostile file raises, the node answers and keeps serving

@@ -50,13 +50,34 @@ def node_settings(**values: object) -> NodeSettings:
     return NodeSettings.from_values(defaults | values)
 
 
-def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingModel:
+def load_model(
+    settings: NodeSettings, log: LoadLog | None = None, *, localizer: Localizer | None = None
+) -> ServingModel:
     """Load settings.model_path on settings.device and run it once; NeuroLocError if it fails.
 
     `log` receives what the Localizer chose at load (precision, threads) and the thread cap below,
-    once everything loaded: a file that fails says so in one line, without them.
+    once everything loaded: a file that fails says so in one line, without them. `localizer`, the
+    one already serving the same model file, is used as it is: only the site map is loaded (a map swap).
     """
     held = HeldLog()
+    if localizer is None:
+        localizer = _load_localizer(settings, held)
+    try:
+        refined, note = load_site_map(settings, localizer)
+    except NeuroLocError:
+        raise
+    except Exception as exc:  # a map the reader's checks missed must still be one line, never a crash
+        raise NeuroLocError(
+            f"{settings.map_path}: site map cannot be loaded ({type(exc).__name__}: {first_line(exc)})"
+        ) from None
+    held.release(log or LOG.log)
+    if refined is not None and not settings.num_threads:
+        note += leave_a_core(localizer)
+    return ServingModel(localizer, settings.model_path, refined, note)
+
+
+def _load_localizer(settings: NodeSettings, log: LoadLog) -> Localizer:
+    """The Localizer of settings.model_path, test-run once; NeuroLocError if it cannot serve."""
     device = settings.device
     if settings.num_threads > MAX_THREADS:
         raise NeuroLocError(f"num_threads {settings.num_threads}: at most {MAX_THREADS}")
@@ -67,7 +88,7 @@ def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingMod
         device=device,
         num_threads=settings.num_threads or None,
         precision=settings.precision,
-        log=held,
+        log=log,
     )
     threads = settings.num_threads
     if threads and localizer.num_threads == threads and torch.get_num_threads() != threads:
@@ -82,18 +103,7 @@ def load_model(settings: NodeSettings, log: LoadLog | None = None) -> ServingMod
     except Exception as exc:  # any failure of a test run means the file cannot serve
         raise NeuroLocError(f"{settings.model_path}: test inference failed ({first_line(exc)})") from None
     localizer.set_online_memory(settings.online_memory)
-    try:
-        refined, note = load_site_map(settings, localizer)
-    except NeuroLocError:
-        raise
-    except Exception as exc:  # a map the reader's checks missed must still be one line, never a crash
-        raise NeuroLocError(
-            f"{settings.map_path}: site map cannot be loaded ({type(exc).__name__}: {first_line(exc)})"
-        ) from None
-    held.release(log or LOG.log)
-    if refined is not None and not settings.num_threads:
-        note += leave_a_core(localizer)
-    return ServingModel(localizer, settings.model_path, refined, note)
+    return localizer
 
 
 class HeldLog:
