@@ -1,14 +1,20 @@
-"""Bad input to the `neuroloc` CLI, run as a real process: exit 2, one stderr line naming the problem.
+"""Bad input to the `neuroloc` CLI: exit 2, one stderr line naming the problem.
 
-No traceback and no warning (torch's included) may reach stderr before that line.
+No traceback and no warning (torch's included) may reach stderr before that line. The cases of
+REAL_PROCESS, one per kind of command, run as real processes (what a start-up prints counts); the
+others through `main` in this process, with stderr read at the file descriptor (what torch's C++
+prints counts) and every Python warning recorded, not only the first of its kind.
 """
 
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from neuroloc_ros.cli import main
 
 NEUROLOC = str(Path(sys.executable).parent / "neuroloc")
 IMAGE_TOPIC = "/camera/image_raw"
@@ -172,18 +178,51 @@ CASES = {
 }
 
 
+# A real process for each kind of command: a model file (eval), a checkpoint (export), training, a bag
+# (bag-eval), the ROS tools (replay: in a process of its own, as it starts ROS).
+REAL_PROCESS = frozenset(
+    {"eval_text_model", "export_runs_code", "train_binary_config", "bag_eval_empty_bag", "replay_no_images"}
+    | {name for name in CASES if name.startswith("replay_")}
+)
+
+
+def neuroloc(args: list[str], capfd: pytest.CaptureFixture[str], *, real_process: bool) -> tuple[int, str]:
+    """Exit code and stderr of `neuroloc ARGS`; a Python warning a process would print fails the test."""
+    if real_process:
+        done = subprocess.run([NEUROLOC, *args], capture_output=True, text=True, timeout=120, check=False)
+        return done.returncode, done.stderr
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for hidden in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+            warnings.simplefilter("ignore", hidden)  # what Python hides by default outside __main__
+        try:
+            code = main(args)
+        except SystemExit as exc:  # argparse's errors, as the console script exits with them
+            code = int(exc.code or 0)
+    err = capfd.readouterr().err
+    assert not caught, [str(w.message) for w in caught]
+    return code, err
+
+
 @pytest.mark.parametrize("case", list(CASES))
 def test_bad_input_is_one_line_naming_it(
-    case: str, bad: dict, synth_scene: Path, tmp_path: Path, ros_domain_module: int
+    case: str,
+    bad: dict,
+    synth_scene: Path,
+    *,
+    tmp_path: Path,
+    ros_domain_module: int,
+    capfd: pytest.CaptureFixture[str],
 ) -> None:
     command, expected = CASES[case]
     names = {**{k: str(v) for k, v in bad.items()}, "scene": str(synth_scene), "out": str(tmp_path / "out")}
     args = [part.format(**names) for part in command.split()]
-    done = subprocess.run([NEUROLOC, *args], capture_output=True, text=True, timeout=120, check=False)
-    assert done.returncode == 2, (done.stdout, done.stderr)
-    lines = done.stderr.splitlines()
-    assert len(lines) == 1, done.stderr
+    capfd.readouterr()  # what came before this case
+    code, stderr = neuroloc(args, capfd, real_process=case in REAL_PROCESS)
+    assert code == 2, stderr
+    lines = stderr.splitlines()
+    assert len(lines) == 1, stderr
     assert expected.format(**names) in lines[0]
-    assert "Traceback" not in done.stderr
-    assert "Warning" not in done.stderr
+    assert "Traceback" not in stderr
+    assert "Warning" not in stderr
     assert not bad["marker"].exists()  # no pickle was run

@@ -142,11 +142,16 @@ def test_replay_into_a_running_node(
 
 
 def test_demo_short_run(ros_domain: int, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    # The bundled bag and model (bags/demo/, models/demo.pt), 12 frames one pose at a time.
+    # The bundled bag and model (bags/demo/, models/demo.pt), 12 frames one pose at a time, then 5 raw
+    # frames per size (test_raw_transport.py counts 100 of them arriving)
     out = tmp_path / "demo"
-    assert main(["demo", "--max-frames", "12", "--lossless", "--out", str(out), "--quiet"]) == 0
+    command = ["demo", "--max-frames", "12", "--lossless", "--raw-frames", "5", "--out", str(out), "--quiet"]
+    assert main(command) == 0
     printed = capsys.readouterr().out
     assert "demo: replaying" in printed
+    raw = json.loads((out / "raw_transport.json").read_text())
+    assert [row["sent"] for row in raw] == [5, 5]
+    assert "raw frames: Fast DDS profile" in printed
     assert "Method" in printed
     assert "live: 12/12 served (drop rate 0.0%)" in printed
     report = json.loads((out / "report.json").read_text())
