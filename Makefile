@@ -17,9 +17,10 @@ $(STAMP): requirements.lock setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-# pytest-xdist workers; a test module runs whole on one worker (its module fixtures: nodes, maps).
+# pytest-xdist workers; a test module runs whole on one worker (its module fixtures: nodes, maps),
+# the longest first (test/conftest.py's LONGEST_FIRST, not xdist's order by test count).
 JOBS ?= 2
-PYTEST := $(PY) -m pytest -q -n $(JOBS) --dist loadfile
+PYTEST := $(PY) -m pytest -q -n $(JOBS) --dist loadfile --no-loadscope-reorder
 
 # mypy (20 s on one core) runs beside pytest, whose workers wait on nodes and processes part of the
 # time; its report follows pytest's, and either failing fails the target.
