@@ -31,7 +31,8 @@ test: setup
 	$(PY) -m ruff check .
 	$(MYPY_BESIDE) $(PYTEST) test; $(MYPY_RESULT)
 
-# The fast tier: no DDS, no training, no structure from motion (markers `ros`, `train`, `slow`).
+# The fast tier: no DDS, no training, no structure from motion, ONNX export or map build (markers
+# `ros`, `train`, `slow`); make test runs them all.
 test-fast: setup
 	$(PY) -m ruff check .
 	$(MYPY_BESIDE) $(PYTEST) -m "not ros and not train and not slow" test; $(MYPY_RESULT)

@@ -21,6 +21,7 @@ SAMPLES = ("7scenes-sample/stairs", "robotcar-loop")
 DOMAIN_LOCKS = Path("/tmp/neuroloc_ros_domains")
 
 ROS_FIXTURES = frozenset({"ros_domain", "ros_domain_module"})
+SLOW_FIXTURES = frozenset({"built"})  # a map build
 
 
 # The modules by their time, longest first (the sum of their tests' --durations on a 2-core EPYC,
@@ -64,11 +65,14 @@ LONGEST_FIRST = (
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Mark every test that starts ROS (it claims a domain) as `ros`, which `make test-fast` skips;
-    the longest modules first, the others in their order."""
+    """Mark every test that starts ROS (it claims a domain) as `ros` and every test on a built map as
+    `slow`, which `make test-fast` skips; the longest modules first, the others in their order."""
     for item in items:
-        if ROS_FIXTURES & set(getattr(item, "fixturenames", ())):
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if ROS_FIXTURES & fixtures:
             item.add_marker(pytest.mark.ros)
+        if SLOW_FIXTURES & fixtures:
+            item.add_marker(pytest.mark.slow)
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 

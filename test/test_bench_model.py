@@ -2,10 +2,14 @@
 
 import json
 
+import pytest
+
 from neuroloc_ros.cli import main
 from neuroloc_ros.modelfile.build import export_untrained
 from neuroloc_ros.modelfile.contract import ExportOptions
 from neuroloc_ros.training.precision import cpu_has_bf16
+
+pytestmark = pytest.mark.slow  # every exported form, ONNX and int8 included, timed
 
 SMALL = ["--backbone", "resnet18", "--feat-dim", "32", "--size", "48", "--rounds", "2", "--no-hebbian"]
 

@@ -16,6 +16,8 @@ from neuroloc_ros.cli import main
 from neuroloc_ros.data import open_dataset
 from neuroloc_ros.errors import NeuroLocError
 
+pytestmark = pytest.mark.slow  # structure from motion (pycolmap)
+
 pytest.importorskip("pycolmap")
 
 FRAMES, SIZE = 80, (320, 240)
@@ -285,7 +287,6 @@ def test_frames_from_a_video(scene: Path, tmp_path: Path) -> None:
     assert cv2.imread(str(tmp_path / "images" / shots[1].name)).shape == (SIZE[1], SIZE[0], 3)
 
 
-@pytest.mark.slow
 def test_the_llff_sample_registers_and_matches_its_own_poses(
     sample_data: Path, tmp_path: Path, capsys
 ) -> None:

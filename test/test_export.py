@@ -248,6 +248,7 @@ def test_an_old_format_checkpoint_exports_or_says_in_one_line_why_not(tmp_path: 
     assert not (tmp_path / "no.pt").exists()
 
 
+@pytest.mark.slow
 def test_an_unfrozen_model_file_is_written_in_another_form_with_its_weights_and_metadata(
     trained, tmp_path, capsys
 ):

@@ -67,6 +67,7 @@ ADVERSARIAL = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", sorted(ADVERSARIAL))
 def test_memory_stays_finite_and_bounded_over_10000_adversarial_writes_for_every_eta(kind):
     g = torch.Generator().manual_seed(0)

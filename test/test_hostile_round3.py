@@ -140,6 +140,7 @@ def test_a_non_finite_loss_stops_training_with_one_line_naming_the_epoch(synth_s
     assert not (out / "best.pt").exists()
 
 
+@pytest.mark.train
 def test_sigint_while_a_checkpoint_is_written_exits_130_and_keeps_it_whole(synth_scene: Path, tmp_path: Path):
     from neuroloc_ros.checkpoint import load_checkpoint
 

@@ -187,6 +187,7 @@ def test_feature_auto_keeps_what_the_calibration_frames_measure_best(two_scales)
     assert "feature auto: orb refined" in two_scales[1.0]["output"]
 
 
+@pytest.mark.slow
 def test_a_lens_is_undone_before_triangulation_and_pnp(scene, tiny_model, tmp_path):
     errors = {}
     for declared in (True, False):

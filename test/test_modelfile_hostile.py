@@ -230,6 +230,7 @@ def test_files_are_written_with_the_umask_mode(tmp_path, umask):
         assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask, path
 
 
+@pytest.mark.slow
 def test_the_onnx_online_memory_refusal_advises_what_export_accepts(tmp_path):
     onnx_file = export_untrained(
         tmp_path / "m.onnx",

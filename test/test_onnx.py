@@ -23,6 +23,8 @@ from neuroloc_ros.modelfile.reader import read_metadata
 from neuroloc_ros.node.params import NodeSettings, parameter_specs
 from neuroloc_ros.node.serving import load_model
 
+pytestmark = pytest.mark.slow  # ONNX exports (the dynamo exporter, ~10 s each)
+
 CFG = ModelConfig(variant="hebbian", backbone="resnet18", feat_dim=64, input_size=64)
 FOREIGN = "not a NeuroLoc model (ONNX file without metadata.json in its metadata)"
 OUTPUTS = ["position", "orientation_wxyz", "grid_center", "grid_index", "covariance", "confidence"]

@@ -9,6 +9,8 @@ from neuroloc_ros.modelfile.int8 import MIN_CALIBRATION_FRAMES
 from neuroloc_ros.modelfile.localizer import Localizer
 from neuroloc_ros.modelfile.reader import read_metadata
 
+pytestmark = pytest.mark.slow  # int8 ONNX exports
+
 COMMON = ["export", "--untrained", "--backbone", "resnet18", "--feat-dim", "64", "--input-size", "64"]
 
 

@@ -15,10 +15,13 @@ from neuroloc_ros.evaluation.stability import online_drift, spread, write_sensit
 from neuroloc_ros.modelfile.reader import read_metadata
 from neuroloc_ros.resources import bundled
 
-pytestmark = pytest.mark.skipif(
-    read_metadata(bundled("models/demo.pt"))["variant"] not in ("hebbian", "neuroloc"),
-    reason="the bundled model has no Hebbian storage",
-)
+pytestmark = [
+    pytest.mark.skipif(
+        read_metadata(bundled("models/demo.pt"))["variant"] not in ("hebbian", "neuroloc"),
+        reason="the bundled model has no Hebbian storage",
+    ),
+    pytest.mark.slow,  # 200 frames through the demo model
+]
 
 
 @pytest.fixture(scope="module")
