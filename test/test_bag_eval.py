@@ -231,6 +231,7 @@ def test_max_gap_must_be_finite_and_positive(tmp_path: Path, tiny_model: Path, g
     assert stop.value.code == 2
 
 
+@pytest.mark.slow
 def test_gating_reports_accuracy_before_and_after_the_nodes_gate(tmp_path):
     root = Path(__file__).resolve().parents[1]
     bag, model = root / "bags" / "demo", root / "models" / "demo.pt"

@@ -85,6 +85,7 @@ def test_the_frozen_graph_has_no_batchnorm_and_channels_last_convolutions(frozen
     assert (meta["frozen"], meta["online_memory"]) == (True, False)
 
 
+@pytest.mark.slow
 def test_online_memory_on_a_frozen_file_is_refused_with_the_reason(frozen):
     loc = Localizer(frozen)
     loc.set_online_memory(False)

@@ -130,6 +130,7 @@ def test_a_pretrained_backbone_with_non_finite_values_is_refused_at_load(synth_s
     assert not (tmp_path / "run" / "last.pt").exists()
 
 
+@pytest.mark.train
 def test_a_non_finite_loss_stops_training_with_one_line_naming_the_epoch(synth_scene: Path, tmp_path: Path):
     out = tmp_path / "run"
     args = ["train", "7scenes", str(synth_scene), *TINY, "--epochs", "3", "--out", str(out), "--quiet"]
@@ -193,6 +194,7 @@ def test_a_zero_quaternion_ground_truth_sample_is_one_line_naming_the_bag(tmp_pa
     )
 
 
+@pytest.mark.slow
 def test_a_bag_with_garbage_metadata_but_an_intact_mcap_is_evaluated_in_full(
     tmp_path: Path, tiny_model: Path
 ):

@@ -175,6 +175,7 @@ def bombs(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[st
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "problem"),
     [("metadata", "metadata.json would inflate to 3145"), ("record", "data/999 would inflate to 3145")],
