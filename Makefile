@@ -8,7 +8,8 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
-# pip byte-compiles one file at a time; compileall does it on every core (1 min 36 s -> 1 min 12 s on 2 cores).
+# pip byte-compiles one file at a time; compileall does it on every core (make setup
+# 1 min 36 s -> 1 min 15 s on a 2-core AVX2 EPYC, 2026-12-22).
 # torch ships one test helper in 3.12 syntax, which 3.11 cannot compile.
 $(STAMP): requirements.lock setup.py setup.cfg package.xml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)

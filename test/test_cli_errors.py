@@ -181,7 +181,7 @@ CASES = {
 # A real process for each kind of command: a model file (eval), a checkpoint (export), training, a bag
 # (bag-eval), the ROS tools (replay: in a process of its own, as it starts ROS).
 REAL_PROCESS = frozenset(
-    {"eval_text_model", "export_runs_code", "train_binary_config", "bag_eval_empty_bag", "replay_no_images"}
+    {"eval_text_model", "export_runs_code", "train_binary_config", "bag_eval_empty_bag"}
     | {name for name in CASES if name.startswith("replay_")}
 )
 

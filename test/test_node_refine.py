@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_probe import Probe, image_msg, serving, start_node, wait_until
 
@@ -116,6 +118,18 @@ def test_a_live_map_swap_keeps_the_loaded_model_and_refines_against_the_new_map(
     assert probe.set(map_path="none")[0].successful
     wait_until(lambda: probe.proc.output().count(PROBED) == probed + 1, what="the model probed anew")
     assert probe.set(map_path=str(built[0]))[0].successful
+    # the map and the model's online memory in one atomic request: loaded again, so that the memory holds
+    request = SetParametersAtomically.Request(
+        parameters=[
+            Parameter("map_path", value=str(other)).to_parameter_msg(),
+            Parameter("online_memory", value=True).to_parameter_msg(),
+        ]
+    )
+    assert probe.call(
+        SetParametersAtomically, "/neuroloc/set_parameters_atomically", request, 30
+    ).result.successful
+    wait_until(lambda: probe.proc.output().count(PROBED) == probed + 2, what="the model loaded again")
+    assert probe.set(map_path=str(built[0]), online_memory=False)[0].successful
 
 
 def test_a_bad_map_at_start_up_is_one_line_and_exit_1(ros_domain, tiny_model, built, tmp_path):

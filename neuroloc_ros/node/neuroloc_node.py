@@ -151,7 +151,9 @@ class NeuroLocNode(LifecycleNode):
             return SetParametersResult(successful=False, reason=str(exc))
         changed = {name for name in values if getattr(new, name) != getattr(self.settings, name)}
         if self._model is not None and changed & MODEL_PARAMETERS:
-            model, refusal = self._load_for_swap(new, map_only=changed & MODEL_PARAMETERS == {"map_path"})
+            # the map alone: the serving model goes on (a change of its memory too loads it again)
+            map_only = changed & (MODEL_PARAMETERS | {"online_memory"}) == {"map_path"}
+            model, refusal = self._load_for_swap(new, map_only=map_only)
             if model is None:
                 self.get_logger().error(f"model not swapped, the old one keeps serving: {refusal}")
                 return SetParametersResult(successful=False, reason=f"model not swapped: {refusal}")
