@@ -8,13 +8,20 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
-# pip byte-compiles one file at a time; compileall does it on every core (make setup
-# 1 min 36 s -> 1 min 15 s on a 2-core AVX2 EPYC, 2026-12-22).
-# torch ships one test helper in 3.12 syntax, which 3.11 cannot compile.
+# uv (pinned in the lock, bootstrapped by pip) unpacks the wheels in parallel: 3 s against pip's 48 s
+# on a 2-core AVX2 EPYC (2026-12-22, wheels cached); pip installs them if uv cannot. uv reads no
+# pip.conf, so pip's find-links (a local wheel folder, as for torch's +cpu build) are handed on.
+# compileall byte-compiles on every core (the environment may forbid writing .pyc at import); test
+# folders are left out, and torch's one test helper in 3.12 syntax, which 3.11 cannot compile.
+FIND_LINKS = $(foreach d,$(sort $(PIP_FIND_LINKS) $(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null)),--find-links $(d))
 $(STAMP): requirements.lock setup.py setup.cfg package.xml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r requirements.lock
-	$(PY) -m compileall -q -j 0 -x 'py312_intrinsics' $(VENV)/lib > /dev/null
+	sed -n '/^uv==/,/--hash/p' requirements.lock > $(VENV)/uv.lock
+	$(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r $(VENV)/uv.lock
+	$(VENV)/bin/uv pip install --python $(PY) --quiet --require-hashes --no-deps $(FIND_LINKS) \
+		--index-strategy unsafe-best-match -r requirements.lock \
+		|| $(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r requirements.lock
+	$(PY) -m compileall -q -j 0 -x '(py312_intrinsics|/tests/)' $(VENV)/lib > /dev/null
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 

@@ -1,5 +1,7 @@
 """`neuroloc capture` through the real CLI: synthetic scenes without poses, the llff sample, bad input."""
 
+import contextlib
+import io
 import json
 import shutil
 from pathlib import Path
@@ -302,3 +304,86 @@ def test_the_llff_sample_registers_and_matches_its_own_poses(
     assert summary["registered"] >= 0.95 * 62
     errors = compare(all_frames("colmap", tmp_path / "horns"), all_frames("llff", horns))
     assert errors["rotation_deg"] < 1.0, errors
+
+
+@pytest.fixture(scope="module")
+def capture_maps(folder_capture: tuple[Path, dict], tiny_model: Path, tmp_path_factory) -> dict[str, tuple]:
+    """`neuroloc map build colmap` of the captured room with SIFT, per --points: (SiteMap, stdout)."""
+    from neuroloc_ros.modelfile.site_map import read_site_map
+
+    out, folder = folder_capture[0], tmp_path_factory.mktemp("capture_maps")
+    maps = {}
+    for points in ("triangulate", "reconstruction", "auto"):
+        command = ["map", "build", "colmap", str(out), "--model", str(tiny_model), "--feature", "sift"]
+        printed = io.StringIO()
+        with contextlib.redirect_stdout(printed):
+            code = main([*command, "--points", points, "--quiet", "-o", str(folder / f"{points}.map")])
+        assert code == 0
+        maps[points] = read_site_map(folder / f"{points}.map"), printed.getvalue()
+    return maps
+
+
+def test_a_map_from_the_reconstruction_keeps_its_bundle_adjusted_points(capture_maps, folder_capture) -> None:
+    from neuroloc_ros.data.colmap import read_reconstruction
+
+    site, _ = capture_maps["reconstruction"]
+    assert site.build["feature_selection"]["points"] == "reconstruction"
+    model = read_reconstruction(folder_capture[0] / "sparse" / "0")
+    model_xyz = np.array([p.xyz for p in model.points3D.values()])
+    xyz = site.arrays["point_xyz_P3"].astype(np.float64)
+    assert 100 <= len(xyz) <= len(model_xyz)
+    nearest = np.min(np.linalg.norm(xyz[:, None] - model_xyz[None], axis=2), axis=1)
+    assert nearest.max() < 1e-5 * np.ptp(model_xyz, axis=0).max()  # its positions, as float32
+    # each point observed by the keyframes whose keypoints lie on its track
+    assert set(site.arrays["observation_point_O"].tolist()) == set(range(len(xyz)))
+    triangulated, _ = capture_maps["triangulate"]
+    assert triangulated.build["feature_selection"]["points"] == "triangulate"
+    assert site.keyframes == triangulated.keyframes
+
+
+def test_points_auto_measures_both_on_the_same_frames_and_keeps_the_better(capture_maps) -> None:
+    site, printed = capture_maps["auto"]
+    selection = site.build["feature_selection"]
+    measured = selection["measured"]
+    assert set(measured) == {"sift", "sift+reconstruction"}
+    assert measured["sift"]["frames"] == measured["sift+reconstruction"]["frames"] > 0
+    best = max(measured, key=lambda n: (measured[n]["refined"], -measured[n].get("median_position", 1e9)))
+    assert selection["points"] == ("reconstruction" if best == "sift+reconstruction" else "triangulate")
+    assert site.points == capture_maps[selection["points"]][0].points
+    assert "points auto: sift refined" in printed
+    for points in ("triangulate", "reconstruction"):
+        assert set(capture_maps[points][0].build["feature_selection"]["measured"]) == {
+            "sift" if points == "triangulate" else "sift+reconstruction"
+        }
+
+
+def test_the_reconstructions_points_need_a_reconstruction(scene: Path, tiny_model: Path, tmp_path, capsys):
+    command = ["map", "build", "7scenes", str(scene), "--model", str(tiny_model), "--quiet"]
+    assert main([*command, "--points", "reconstruction", "-o", str(tmp_path / "m.map")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert "the 7scenes dataset has no reconstruction (--points reconstruction takes a colmap dataset)" in err
+    assert not (tmp_path / "m.map").exists()
+
+
+@pytest.mark.train
+def test_a_model_trained_in_sfm_units_says_so_in_info_eval_and_the_node(folder_capture, tmp_path, capsys):
+    from neuroloc_ros.node.serving import load_model, node_settings
+
+    out = str(folder_capture[0])
+    tiny = ["--backbone", "resnet18", "--feat-dim", "16", "--input-size", "32", "--batch-size", "8"]
+    run = tmp_path / "run"
+    train = ["train", "colmap", out, *tiny, "--epochs", "1", "--precision", "fp32"]
+    assert main([*train, "--out", str(run), "--quiet"]) == 0
+    assert main(["export", str(run / "last.pt"), "-o", str(tmp_path / "m.pt")]) == 0
+    capsys.readouterr()
+    assert main(["info", str(tmp_path / "m.pt")]) == 0
+    assert json.loads(capsys.readouterr().out)["dataset"]["units"] == SFM_UNITS
+    assert main(["eval", str(tmp_path / "m.pt"), "colmap", out, "--quiet", "--out", str(tmp_path / "e")]) == 0
+    title, _, _, row, *_ = (tmp_path / "e" / "table.txt").read_text().splitlines()
+    assert title.endswith(f"positions in its units, u ({SFM_UNITS}; the thresholds' cm and m read as u)")
+    assert "u, " in row
+    assert "m, " not in row
+    said: list[str] = []
+    load_model(node_settings(model_path=str(tmp_path / "m.pt")), lambda _level, line: said.append(line))
+    assert f"m.pt: poses in its training set's units, not metres: {SFM_UNITS}" in "\n".join(said)

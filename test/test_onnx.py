@@ -1,6 +1,7 @@
 """The ONNX file: checker-valid, named inputs and outputs, our metadata, ONNX Runtime behind Localizer."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import onnx
@@ -42,6 +43,7 @@ def files(tmp_path_factory):
     ckpt = Checkpoint(CFG.to_dict(), net.state_dict(), stats, grid.to_dict(), uncertainty=calibration)
     folder = tmp_path_factory.mktemp("onnx")
     return {
+        "checkpoint": ckpt,
         "pt": export_checkpoint(ckpt, folder / "m.pt", options=ExportOptions(frozen=True)),
         "onnx": export_checkpoint(ckpt, folder / "m.onnx", options=ExportOptions(file_format="onnx")),
         "nchw": export_checkpoint(
@@ -60,6 +62,19 @@ def assert_same_poses(a, b) -> None:
     np.testing.assert_array_equal(a.grid_index, b.grid_index)
     np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-3, atol=1e-7)
     np.testing.assert_allclose(a.confidence, b.confidence, atol=1e-4)
+
+
+def test_a_network_exported_again_is_the_same_file_and_a_changed_one_is_exported_anew(files, tmp_path):
+    nchw = ExportOptions(file_format="onnx", onnx_input="nchw-float")
+    ckpt = files["checkpoint"]
+    again = export_checkpoint(ckpt, tmp_path / "again.onnx", options=nchw)  # this process's latest export
+    assert onnx.load(str(again)) == onnx.load(str(files["nchw"]))
+    state = {name: tensor.clone() for name, tensor in ckpt.state_dict.items()}
+    state["position.bias"] += 1.0
+    changed = export_checkpoint(replace(ckpt, state_dict=state), tmp_path / "changed.onnx", options=nchw)
+    image = {"image": np.random.default_rng(0).random((1, 3, 64, 64), dtype=np.float32)}
+    before, after = (ort.InferenceSession(str(path)).run(["position"], image)[0] for path in (again, changed))
+    assert np.abs(after - before).min() > 0.1  # the bias moved every coordinate
 
 
 def test_the_file_passes_the_checker_with_named_io_and_our_metadata(files):

@@ -18,8 +18,9 @@ COMMON = ["export", "--untrained", "--backbone", "resnet18", "--feat-dim", "64",
 def int8_and_fp32(synth_scene, tmp_path_factory):
     folder = tmp_path_factory.mktemp("int8")
     calibration = ["--calibration", "7scenes", str(synth_scene), "--calibration-frames", "20"]
-    assert main([*COMMON, "--precision", "int8", *calibration, "-o", str(folder / "int8.onnx")]) == 0
     assert main([*COMMON, "-o", str(folder / "fp32.onnx")]) == 0
+    # the same network again: this process quantizes the graph it exported for fp32.onnx
+    assert main([*COMMON, "--precision", "int8", *calibration, "-o", str(folder / "int8.onnx")]) == 0
     return folder / "int8.onnx", folder / "fp32.onnx"
 
 

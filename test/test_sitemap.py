@@ -286,3 +286,46 @@ def test_a_map_with_compressed_entries_is_refused_without_inflating_them(built, 
     bad = forge(built[0], tmp_path / "deflated.map", deflate=True)
     with pytest.raises(NeuroLocError, match="is compressed"):
         read_site_map(bad)
+
+
+def test_keypoints_take_the_reconstructions_points_they_lie_on():
+    import cv2
+
+    from msg_adapters.camera import Distortion, PinholeCamera
+    from neuroloc_ros.sitemap.features import LocalFeatures
+    from neuroloc_ros.sitemap.reconstruction import Tracks, points_from_tracks
+
+    def keypoints(*xy: tuple[float, float]) -> LocalFeatures:
+        descriptors = np.arange(len(xy) * 4, dtype=np.uint8).reshape(-1, 4) * 10
+        return LocalFeatures(np.array(xy, np.float32), descriptors)
+
+    xyz = np.arange(12, dtype=np.float64).reshape(4, 3)
+    tracks = Tracks(
+        xyz_P3=xyz,
+        pixels=[
+            np.array([[10.2, 10.0], [50.0, 51.4], [200.0, 200.0]]),
+            np.array([[30.0, 30.0]]),
+            np.zeros((0, 2)),
+        ],
+        point=[np.array([0, 1, 2]), np.array([1]), np.zeros(0, np.int64)],
+    )
+    first = keypoints((10.0, 10.0), (10.5, 10.0), (50.0, 50.0), (100.0, 100.0))
+    second = keypoints((30.5, 30.0))
+    points = points_from_tracks(
+        [first, second, keypoints((5.0, 5.0))],
+        np.array([0, 1, 2]),
+        tracks,
+        lens=(PinholeCamera(100.0, 100.0, 160.0, 120.0, 320, 240), Distortion()),
+        norm=cv2.NORM_L2,
+    )
+    # observation 0 takes the nearer of two keypoints, 2 and point 3 have no keypoint on them
+    np.testing.assert_array_equal(points.xyz_P3, xyz[[0, 1]])
+    observed = zip(points.observation_point_O.tolist(), points.observation_keyframe_O.tolist(), strict=True)
+    assert sorted(observed) == [
+        (0, 0),
+        (1, 0),
+        (1, 1),
+    ]
+    np.testing.assert_array_equal(points.descriptors_PD[0], first.descriptors_ND[0])
+    mean = (first.descriptors_ND[2].astype(float) + second.descriptors_ND[0]) / 2
+    np.testing.assert_array_equal(points.descriptors_PD[1], np.rint(mean))

@@ -46,6 +46,7 @@ __all__ = [
     "CAPTURE_FILE",
     "DEFAULT_HOLDOUT",
     "MODEL_FILES",
+    "PIXEL_CENTRE",
     "SFM_UNITS",
     "camera_of",
     "find_images",

@@ -134,6 +134,7 @@ def _meta(localizer: Localizer, test_set: PoseDataset) -> dict[str, Any]:
             "root": str(test_set.root),
             "split": test_set.split,
             "frames": len(test_set),
+            **({"units": str(test_set.info["units"])} if "units" in test_set.info else {}),
         },
     }
 

@@ -137,8 +137,15 @@ def _fold_cell(fold: Mapping[str, Any] | None) -> str:
 
 
 def format_table(summary: Mapping[str, Any]) -> str:
-    """The paper-format table: median and mean (m, deg), threshold shares, grid accuracy per method."""
+    """The paper-format table: median and mean (m, deg), threshold shares, grid accuracy per method.
+
+    A dataset in other units than metres (an SfM capture without a scale source) says so in the title,
+    and its positions carry `u` (its units), not `m`.
+    """
     scene = summary["scene"]
+    units = summary.get("meta", {}).get("dataset", {}).get("units")
+    metric = units is None or str(units).startswith("metres")
+    unit = "m" if metric else "u"
     keys = [threshold_name(m, d) for m, d in THRESHOLDS]
     header = ["Method", f"{scene} median", "mean", *[k.replace("_", "/") for k in keys], "grid acc"]
     rows = [header]
@@ -147,8 +154,8 @@ def format_table(summary: Mapping[str, Any]) -> str:
         rows.append(
             [
                 name,
-                f"{s['median_position_m']:.3f}m, {s['median_rotation_deg']:.2f}°",
-                f"{s['mean_position_m']:.3f}m, {s['mean_rotation_deg']:.2f}°",
+                f"{s['median_position_m']:.3f}{unit}, {s['median_rotation_deg']:.2f}°",
+                f"{s['mean_position_m']:.3f}{unit}, {s['mean_rotation_deg']:.2f}°",
                 *[f"{100 * s['within'][k]:.1f}%" for k in keys],
                 "-" if grid is None else f"{100 * grid:.1f}%",
             ]
@@ -163,7 +170,10 @@ def format_table(summary: Mapping[str, Any]) -> str:
             "mean rotation error near the w = 0 fold (|w| < 0.1) / elsewhere (|w| >= 0.3): "
             + "; ".join(folds)
         )
-    return f"{scene}: {frames} frames\n" + "\n".join(lines)
+    title = f"{scene}: {frames} frames"
+    if not metric:
+        title += f"; positions in its units, u ({units}; the thresholds' cm and m read as u)"
+    return title + "\n" + "\n".join(lines)
 
 
 def summarize_uncertainty(result: FrameResults) -> dict[str, Any] | None:

@@ -22,6 +22,8 @@ over the initializers and constant tensors.
 from __future__ import annotations
 
 import copy
+import hashlib
+import io
 import logging
 import warnings
 from collections.abc import Iterator
@@ -106,18 +108,39 @@ def _quiet_exporter() -> Iterator[None]:
         logger.setLevel(level)
 
 
+_LAST_EXPORT: dict[str, onnx.ModelProto] = {}
+"""The latest network exported in this process, by the sha256 of the pickled module (and `float32`):
+the fp32 and int8 files of one network (bench model, export twice) trace it once."""
+
+
+def _identity(module: nn.Module, float32: bool) -> str:
+    pickled = io.BytesIO()
+    torch.save(module, pickled)
+    return hashlib.sha256(pickled.getvalue() + bytes([float32])).hexdigest()
+
+
 def export_network(module: ExportedNeuroLoc, *, float32: bool) -> onnx.ModelProto:
     """`module.pose` as ONNX: input `image` float32 [B, 3, S, S] (B dynamic) -> the named outputs.
 
     `float32` computes the metric part in float32 too (a copy of the module with float32 buffers).
+    The same module exported again in this process is a copy of the graph exported before.
     """
+    import onnx
+
     if module.bf16:
         raise NeuroLocError("an ONNX file is exported from the float32 network, not from bf16")
-    if float32:
-        module = copy.deepcopy(module)._apply(lambda t: t.float() if t.dtype == torch.float64 else t)
-    wrapper = _PoseOutputs(module.eval()).eval()
-    size = module.input_size
-    return torch_to_onnx(wrapper, torch.zeros(2, 3, size, size), wrapper.names)
+    identity = _identity(module.eval(), float32)
+    if identity not in _LAST_EXPORT:
+        if float32:
+            module = copy.deepcopy(module)._apply(lambda t: t.float() if t.dtype == torch.float64 else t)
+        wrapper = _PoseOutputs(module.eval()).eval()
+        size = module.input_size
+        exported = torch_to_onnx(wrapper, torch.zeros(2, 3, size, size), wrapper.names)
+        _LAST_EXPORT.clear()
+        _LAST_EXPORT[identity] = exported
+    model = onnx.ModelProto()
+    model.CopyFrom(_LAST_EXPORT[identity])
+    return model
 
 
 def torch_to_onnx(module: nn.Module, example: Tensor, outputs: list[str]) -> onnx.ModelProto:

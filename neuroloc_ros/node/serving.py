@@ -103,6 +103,9 @@ def _load_localizer(settings: NodeSettings, log: LoadLog) -> Localizer:
     except Exception as exc:  # any failure of a test run means the file cannot serve
         raise NeuroLocError(f"{settings.model_path}: test inference failed ({first_line(exc)})") from None
     localizer.set_online_memory(settings.online_memory)
+    units = (localizer.metadata.get("dataset") or {}).get("units")
+    if units is not None and not str(units).startswith("metres"):
+        log(logging.WARNING, f"{settings.model_path}: poses in its training set's units, not metres: {units}")
     return localizer
 
 

@@ -2,7 +2,8 @@
 
 Stages, each in its own module: keyframes by pose spacing (keyframes.py; the spacing follows the
 scene, scale.py), local features (features.py), pairs of keyframes near in pose, matched and
-triangulated from their known poses (triangulate.py).
+triangulated from their known poses (triangulate.py), or, for a dataset read from a COLMAP model,
+the model's bundle-adjusted points tied to the keyframes' features (reconstruction.py).
 
 The map measures itself on training frames it does not hold (never a test split):
 - NeuroLoc's error on the held-out tail of each training sequence (the frames model selection held
@@ -14,7 +15,9 @@ The map measures itself on training frames it does not hold (never a test split)
   make the 95 % ellipsoids of the position and of the rotation hold 95 % of those frames.
 - `feature: auto` measures each local feature (ORB, SIFT) on those calibration frames and keeps the
   one that refines most of them (then the lower median error), among those whose extraction of a
-  live image fits FEATURE_BUDGET_MS.
+  live image fits FEATURE_BUDGET_MS. `points: auto` on a dataset read from a COLMAP model measures
+  the reconstruction's points beside the triangulated ones the same way, on the same frames (each
+  feature with each source: candidates `orb`, `sift`, `orb+reconstruction`, `sift+reconstruction`).
 The map written is then built from all keyframes with the chosen feature.
 """
 
@@ -26,7 +29,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,11 +63,17 @@ from neuroloc_ros.sitemap.geometry import optical_axes
 from neuroloc_ros.sitemap.keyframes import axis_angles_deg, select_keyframes
 from neuroloc_ros.sitemap.localize import RefineOptions, Refiner
 from neuroloc_ros.sitemap.pipeline import MAX_CAMERA_DIFFERENCE
+from neuroloc_ros.sitemap.reconstruction import Tracks, points_from_tracks, read_tracks
 from neuroloc_ros.sitemap.scale import MapScale, keyframe_spacing, scale_of
 from neuroloc_ros.sitemap.thumbnails import thumbnail
-from neuroloc_ros.sitemap.triangulate import Points, TriangulationOptions, triangulate_keyframes
+from neuroloc_ros.sitemap.triangulate import (
+    POINT_SOURCES,
+    Points,
+    TriangulationOptions,
+    triangulate_keyframes,
+)
 
-__all__ = ["AUTO", "MapOptions", "build_site_map"]
+__all__ = ["AUTO", "POINT_SOURCES", "MapOptions", "build_site_map"]
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +96,8 @@ class MapOptions:
     """How a map is built (`neuroloc map build` flags)."""
 
     feature: str = AUTO
+    points: str = AUTO
+    """One of POINT_SOURCES, or auto."""
     max_features: int = 2000
     spacing_m: float = 0.0
     """0: the scene's own (scale.keyframe_spacing)."""
@@ -99,6 +110,21 @@ class MapOptions:
 
 def _bar(total: int, desc: str, progress: bool) -> tqdm:
     return tqdm(total=total, desc=desc, unit="kf", file=sys.stderr, disable=not progress, leave=False)
+
+
+def _tracks(dataset: PoseDataset, points: str) -> Tracks | None:
+    """The reconstruction's tracks the map's points come from, or None (triangulated)."""
+    if points not in (AUTO, *POINT_SOURCES):
+        raise NeuroLocError(f"map build: unknown point source {points!r} (auto, {', '.join(POINT_SOURCES)})")
+    if points == "triangulate":
+        return None
+    tracks = read_tracks(dataset)
+    if tracks is None and points == "reconstruction":
+        raise NeuroLocError(
+            f"{dataset.root}: the {dataset.name} dataset has no reconstruction (--points reconstruction "
+            "takes a colmap dataset)"
+        )
+    return tracks
 
 
 def _check_camera(dataset: PoseDataset, localizer: Localizer) -> PinholeCamera:
@@ -132,10 +158,20 @@ class _Keyframes:
     features: list[LocalFeatures]
     thumbnails_KT: NDArray[np.float32]
     depths: list[NDArray[np.float32] | None] | None
+    tracks: Tracks | None
+    """The reconstruction's tracks the points come from; None: triangulated."""
 
-    def triangulate(self, subset: NDArray[np.int64], progress: bool, desc: str) -> Points:
+    def points(self, subset: NDArray[np.int64], progress: bool, desc: str) -> Points:
         """The points of the keyframes `subset` (indices into this build's keyframes)."""
         frames = self.frames_K[subset]
+        if self.tracks is not None:
+            return points_from_tracks(
+                [self.features[i] for i in subset.tolist()],
+                frames,
+                self.tracks,
+                lens=(self.camera, self.distortion),
+                norm=NORMS[self.feature],
+            )
         bar = _bar(len(subset), desc, progress)
         points = triangulate_keyframes(
             [self.features[i] for i in subset.tolist()],
@@ -315,8 +351,15 @@ class _Build:
                 f"{dataset.root}: the frames' poses give {len(self.frames)} keyframe; a map needs two or more"
             )
         self.head, self.tail = dataset.tail_split(options.holdout)
+        self.tracks = _tracks(dataset, options.points)
         self._priors: dict[int, Prior] = {}
         self.sha256 = file_sha256(model)
+
+    def sources(self) -> list[str]:
+        """The point sources to measure: the one asked for, or under auto both where there are tracks."""
+        if self.tracks is None:
+            return ["triangulate"]
+        return list(POINT_SOURCES) if self.options.points == AUTO else ["reconstruction"]
 
     def prior(self, i: int) -> Prior:
         """NeuroLoc's pose of frame i (computed once per build)."""
@@ -362,6 +405,7 @@ class _Build:
             features,
             thumbs,
             depths,
+            self.tracks,
         )
 
     def calibrate(self, keyframes: _Keyframes, scale: MapScale) -> _Calibration:
@@ -396,7 +440,7 @@ class _Build:
         subset = _away_from(self.frames, held, self.dataset, self.spacing, self.options)
         if len(subset) < 2 or not chosen:
             return 0
-        points = keyframes.triangulate(subset, self.progress, f"triangulating ({desc} calibration map)")
+        points = keyframes.points(subset, self.progress, f"triangulating ({desc} calibration map)")
         if len(points) == 0:
             return 0
         refiner = Refiner(keyframes.site_map(subset, points, {}, {}, scale), RefineOptions())
@@ -438,8 +482,13 @@ class _Build:
         return {name: min(values) for name, values in rounds.items()}
 
 
+def _candidate(feature: str, source: str) -> str:
+    """A candidate's name in the header: the feature, with `+reconstruction` for a reconstruction's points."""
+    return feature if source == "triangulate" else f"{feature}+{source}"
+
+
 def _choose(measured: dict[str, dict[str, float]]) -> str:
-    """The feature that refines the most calibration frames (then the lower median error) in budget."""
+    """The candidate that refines the most calibration frames (then the lower median error) in budget."""
     within = [name for name, m in measured.items() if m["extract_ms"] <= FEATURE_BUDGET_MS] or list(measured)
 
     def rank(name: str) -> tuple[float, float]:
@@ -478,16 +527,20 @@ def build_site_map(
     positions = dataset.positions()
     neuroloc = build.neuroloc_errors()
     prior_scale = scale_of(positions, np.zeros((0, 3)), build.spacing, neuroloc, [])
-    names = list(EXTRACTORS) if options.feature == AUTO else [options.feature]
-    measured: dict[str, dict[str, float]] = {}
-    calibrations: dict[str, _Calibration] = {}
+    features = list(EXTRACTORS) if options.feature == AUTO else [options.feature]
+    sources = build.sources()
     keyframes: dict[str, _Keyframes] = {}
-    for name in names:
-        keyframes[name] = build.keyframes(name)
-        calibrations[name] = build.calibrate(keyframes[name], prior_scale)
-    timings = build.extraction_ms(names, _spread(build.tail + build.head, 5))
-    for name in names:
-        measured[name] = {**calibrations[name].summary(), "extract_ms": timings[name]}
+    for name in features:
+        shared = build.keyframes(name)
+        for source in sources:
+            tracks = build.tracks if source == "reconstruction" else None
+            keyframes[_candidate(name, source)] = replace(shared, tracks=tracks)
+    calibrations = {key: build.calibrate(found, prior_scale) for key, found in keyframes.items()}
+    timings = build.extraction_ms(features, _spread(build.tail + build.head, 5))
+    measured = {
+        key: {**calibrations[key].summary(), "extract_ms": timings[found.feature]}
+        for key, found in keyframes.items()
+    }
     chosen = _choose(measured)
     calibration = calibrations[chosen]
     summary = calibration.summary()
@@ -498,14 +551,18 @@ def build_site_map(
             calibration.frames,
             "the 95 % quantile is then close to their maximum" if calibration.refined else "scales stay 1",
         )
-    if report is not None and len(names) > 1:
+    if report is not None and len(measured) > 1:
         figures = "; ".join(_figures(n, m) for n, m in measured.items())
-        report(f"feature auto: {figures}: {chosen}")
+        varied = " and ".join(w for w, n in (("feature", len(features)), ("points", len(sources))) if n > 1)
+        report(f"{varied} auto: {figures}: {chosen}")
     everything = np.arange(len(build.frames))
-    points = keyframes[chosen].triangulate(everything, progress, "triangulating")
+    final = keyframes[chosen]
+    points = final.points(everything, progress, "triangulating")
     if len(points) == 0:
         raise NeuroLocError(
             f"{dataset.root}: no 3D point could be triangulated between its keyframes (too few matches)"
+            if final.tracks is None
+            else f"{dataset.root}: no keypoint of its keyframes lies on an observation of the reconstruction"
         )
     scale = scale_of(positions, points.xyz_P3, build.spacing, neuroloc, calibration.errors)
     info = {
@@ -515,7 +572,11 @@ def build_site_map(
         "keyframes": len(build.frames),
         "model": str(model),
         "options": asdict(options),
-        "feature_selection": {"chosen": chosen, "measured": measured},
+        "feature_selection": {
+            "chosen": final.feature,
+            "points": "triangulate" if final.tracks is None else "reconstruction",
+            "measured": measured,
+        },
         "seconds": round(time.monotonic() - started, 1),
     }
-    return keyframes[chosen].site_map(everything, points, summary, info, scale)
+    return final.site_map(everything, points, summary, info, scale)

@@ -14,6 +14,7 @@ from neuroloc_ros.data import add_dataset_arguments
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `neuroloc map`."""
     from neuroloc_ros.sitemap.features import AUTO, EXTRACTORS  # no torch: the CLI starts fast
+    from neuroloc_ros.sitemap.triangulate import POINT_SOURCES
 
     parser = subparsers.add_parser(
         "map",
@@ -40,6 +41,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         choices=(AUTO, *EXTRACTORS),
         default=AUTO,
         help="local feature; auto measures each on the calibration frames and keeps the best (%(default)s)",
+    )
+    build.add_argument(
+        "--points",
+        choices=(AUTO, *POINT_SOURCES),
+        default=AUTO,
+        help="where the points come from: triangulated between keyframes from their poses, or the "
+        "bundle-adjusted tracks of a colmap dataset's reconstruction; auto measures both on the "
+        "calibration frames where there is a reconstruction and keeps the better (%(default)s)",
     )
     build.add_argument("--max-features", type=int, default=2000, metavar="N", help="per image (%(default)s)")
     build.add_argument(
@@ -91,6 +100,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
     dataset = dataset_from_args(args, "train")
     options = MapOptions(
         feature=args.feature,
+        points=args.points,
         max_features=args.max_features,
         spacing_m=args.spacing_m or 0.0,
         spacing_deg=args.spacing_deg,

@@ -23,7 +23,12 @@ from neuroloc_ros.sitemap.geometry import camera_from_world, optical_axes, proje
 from neuroloc_ros.sitemap.keyframes import DEGREES_PER_METRE, nearest_keyframes
 from neuroloc_ros.sitemap.matching import match_descriptors
 
-__all__ = ["Points", "TriangulationOptions", "triangulate_keyframes"]
+__all__ = ["POINT_SOURCES", "Points", "TriangulationOptions", "mean_descriptor", "triangulate_keyframes"]
+
+POINT_SOURCES = ("triangulate", "reconstruction")
+"""Where a map's points come from: triangulated here between keyframes from their poses, or a COLMAP
+model's bundle-adjusted tracks (reconstruction.py; datasets read from one). `map build --points
+auto` measures both where the dataset has a reconstruction (build.py)."""
 
 
 @dataclass(frozen=True)
@@ -100,7 +105,8 @@ class _UnionFind:
             self.parent[max(rx, ry)] = min(rx, ry)
 
 
-def _mean_descriptor(descriptors: NDArray[np.uint8], norm: int) -> NDArray[np.uint8]:
+def mean_descriptor(descriptors: NDArray[np.uint8], norm: int) -> NDArray[np.uint8]:
+    """One descriptor for a track: the bitwise majority (Hamming), else the rounded mean."""
     if norm == cv2.NORM_HAMMING:
         bits = np.unpackbits(descriptors, axis=1).mean(axis=0) >= 0.5
         return np.packbits(bits.astype(np.uint8))
@@ -262,7 +268,7 @@ def _tracks(
         index = len(xyz_out)
         xyz_out.append(point)
         descriptors = np.stack([features[kf].descriptors_ND[node - offsets[kf]] for node, kf in keep])
-        desc_out.append(_mean_descriptor(descriptors, norm))
+        desc_out.append(mean_descriptor(descriptors, norm))
         obs_point += [index] * len(keep)
         obs_kf += [kf for _, kf in keep]
     dim = features[0].descriptors_ND.shape[1] if features else 128

@@ -165,6 +165,8 @@ class Trainer:
             "validation": cfg.validation,
             "camera": camera.to_dict() if (camera := train_set.camera()) is not None else None,
         }
+        if "units" in train_set.info:  # SfM formats: how the poses are scaled (neuroloc info shows it)
+            self.dataset_info["units"] = str(train_set.info["units"])
         torch.manual_seed(cfg.seed)
         self.net = build_model(cfg.model)
         if cfg.backbone_weights:
