@@ -195,3 +195,17 @@ def test_no_model_and_a_partial_model_are_refused(tmp_path: Path) -> None:
     (root / "sparse" / "0" / "points3D.bin").unlink()
     with pytest.raises(NeuroLocError, match="without points3D"):
         open_dataset("colmap", root, "train")
+
+
+@pytest.mark.slow  # map builds
+def test_a_model_without_points_triangulates_and_cannot_give_its_points(tmp_path, tiny_model, capsys) -> None:
+    root = write_model(tmp_path / "project")  # poses, no 3D points
+    build = ["map", "build", "colmap", str(root), "--model", str(tiny_model), "--quiet"]
+    build += ["-o", str(tmp_path / "m.map")]
+    assert main([*build, "--points", "reconstruction"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert "sparse/0: the model has no 3D points (--points triangulate)" in err
+    # auto triangulates instead; these blank images then have no features to triangulate
+    assert main([*build, "--points", "auto"]) == 2
+    assert "no 3D point could be triangulated between its keyframes" in capsys.readouterr().err

@@ -119,12 +119,15 @@ def _tracks(dataset: PoseDataset, points: str) -> Tracks | None:
     if points == "triangulate":
         return None
     tracks = read_tracks(dataset)
-    if tracks is None and points == "reconstruction":
-        raise NeuroLocError(
-            f"{dataset.root}: the {dataset.name} dataset has no reconstruction (--points reconstruction "
-            "takes a colmap dataset)"
-        )
-    return tracks
+    if points == "reconstruction":
+        if tracks is None:
+            raise NeuroLocError(
+                f"{dataset.root}: the {dataset.name} dataset has no reconstruction (--points reconstruction "
+                "takes a colmap dataset)"
+            )
+        if len(tracks.xyz_P3) == 0:
+            raise NeuroLocError(f"{dataset.info['model']}: the model has no 3D points (--points triangulate)")
+    return tracks if tracks is not None and len(tracks.xyz_P3) else None
 
 
 def _check_camera(dataset: PoseDataset, localizer: Localizer) -> PinholeCamera:

@@ -26,7 +26,6 @@ from scipy.spatial import cKDTree
 from msg_adapters.camera import Distortion, PinholeCamera, undistort_points
 from neuroloc_ros.data import PoseDataset
 from neuroloc_ros.data.colmap import PIXEL_CENTRE, read_reconstruction
-from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.sitemap.features import WORKING_LONG_SIDE, LocalFeatures
 from neuroloc_ros.sitemap.triangulate import Points, mean_descriptor
 
@@ -48,14 +47,12 @@ class Tracks:
 
 
 def read_tracks(dataset: PoseDataset) -> Tracks | None:
-    """The tracks of a dataset read from a COLMAP model (the `colmap` format), else None."""
+    """The tracks of a dataset read from a COLMAP model (the `colmap` format; maybe no points), else None."""
     if dataset.name != "colmap":
         return None
     model, folder = Path(str(dataset.info["model"])), Path(str(dataset.info["images_folder"]))
     reconstruction = read_reconstruction(model)
     ids = sorted(reconstruction.points3D)
-    if not ids:
-        raise NeuroLocError(f"{model}: the model has no 3D points to build a map from (--points triangulate)")
     index_of = {point_id: n for n, point_id in enumerate(ids)}
     xyz = np.array([reconstruction.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
     by_name = {image.name: image for image in reconstruction.images.values() if image.has_pose}
