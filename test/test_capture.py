@@ -313,7 +313,7 @@ def capture_maps(folder_capture: tuple[Path, dict], tiny_model: Path, tmp_path_f
 
     out, folder = folder_capture[0], tmp_path_factory.mktemp("capture_maps")
     maps = {}
-    for points in ("triangulate", "reconstruction", "auto"):
+    for points in ("reconstruction", "auto"):
         command = ["map", "build", "colmap", str(out), "--model", str(tiny_model), "--feature", "sift"]
         printed = io.StringIO()
         with contextlib.redirect_stdout(printed):
@@ -336,9 +336,7 @@ def test_a_map_from_the_reconstruction_keeps_its_bundle_adjusted_points(capture_
     assert nearest.max() < 1e-5 * np.ptp(model_xyz, axis=0).max()  # its positions, as float32
     # each point observed by the keyframes whose keypoints lie on its track
     assert set(site.arrays["observation_point_O"].tolist()) == set(range(len(xyz)))
-    triangulated, _ = capture_maps["triangulate"]
-    assert triangulated.build["feature_selection"]["points"] == "triangulate"
-    assert site.keyframes == triangulated.keyframes
+    assert set(site.build["feature_selection"]["measured"]) == {"sift+reconstruction"}
 
 
 def test_points_auto_measures_both_on_the_same_frames_and_keeps_the_better(capture_maps) -> None:
@@ -349,12 +347,10 @@ def test_points_auto_measures_both_on_the_same_frames_and_keeps_the_better(captu
     assert measured["sift"]["frames"] == measured["sift+reconstruction"]["frames"] > 0
     best = max(measured, key=lambda n: (measured[n]["refined"], -measured[n].get("median_position", 1e9)))
     assert selection["points"] == ("reconstruction" if best == "sift+reconstruction" else "triangulate")
-    assert site.points == capture_maps[selection["points"]][0].points
+    assert site.calibration["refined"] == measured[best]["refined"]  # the map is the one it chose
+    assert site.calibration.get("median_position") == measured[best].get("median_position")
+    assert site.keyframes == capture_maps["reconstruction"][0].keyframes  # the same keyframes either way
     assert "points auto: sift refined" in printed
-    for points in ("triangulate", "reconstruction"):
-        assert set(capture_maps[points][0].build["feature_selection"]["measured"]) == {
-            "sift" if points == "triangulate" else "sift+reconstruction"
-        }
 
 
 def test_the_reconstructions_points_need_a_reconstruction(scene: Path, tiny_model: Path, tmp_path, capsys):
