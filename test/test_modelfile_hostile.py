@@ -231,27 +231,6 @@ def test_files_are_written_with_the_umask_mode(tmp_path, umask):
         assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask, path
 
 
-@pytest.mark.slow
-def test_the_onnx_online_memory_refusal_advises_what_export_accepts(tmp_path):
-    onnx_file = export_untrained(
-        tmp_path / "m.onnx",
-        backbone="resnet18",
-        feat_dim=16,
-        input_size=32,
-        options=ExportOptions(file_format="onnx"),
-    )
-    with pytest.raises(NeuroLocError) as caught:
-        Localizer(onnx_file).set_online_memory(True)
-    message = str(caught.value)
-    assert "ONNX files have none" in message
-    assert "TorchScript file exported with" in message
-    assert read_metadata(onnx_file)["metadata_sha256"]
-    # the flag it names is the one export accepts for a TorchScript file, and refuses for ONNX
-    refused = neuroloc("export", "--untrained", "--online-memory", "-o", str(tmp_path / "x.onnx"))
-    assert refused.returncode == 2
-    assert "needs a TorchScript file" in refused.stderr
-
-
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):

@@ -128,9 +128,15 @@ def test_nchw_float_takes_the_documented_normalisation_and_has_no_float64(files)
     assert_same_poses(Localizer(files["nchw"]).predict(images), expected)
 
 
-def test_online_memory_is_refused_and_the_node_and_bag_eval_serve_onnx(files, tmp_path):
-    with pytest.raises(NeuroLocError, match=r"m\.onnx: online_memory needs a writable .* an ONNX file"):
+def test_online_memory_is_refused_and_the_node_and_bag_eval_serve_onnx(files, tmp_path, capsys):
+    refusal = r"m\.onnx: online_memory needs a writable .* an ONNX file"
+    with pytest.raises(NeuroLocError, match=refusal) as caught:
         Localizer(files["onnx"]).set_online_memory(True)
+    assert "ONNX files have none" in str(caught.value)
+    assert "TorchScript file exported with" in str(caught.value)
+    # the flag it names is the one export accepts for a TorchScript file, and refuses for ONNX
+    assert main(["export", "--untrained", "--online-memory", "-o", str(tmp_path / "x.onnx")]) == 2
+    assert "needs a TorchScript file" in capsys.readouterr().err
     values = {spec.name: spec.default for spec in parameter_specs()}
     serving = load_model(NodeSettings.from_values(values | {"model_path": str(files["onnx"])}))
     assert serving.localizer.runtime == "onnxruntime"
