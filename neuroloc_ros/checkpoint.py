@@ -17,7 +17,7 @@ from torch import Tensor
 
 from neuroloc_ros.errors import NeuroLocError
 from neuroloc_ros.files import file_mode, is_torchscript, read_torch_file
-from neuroloc_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
+from neuroloc_ros.model.config import IMAGENET_MEAN, IMAGENET_STD
 
 __all__ = [
     "FORMAT",

@@ -56,13 +56,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from neuroloc_ros.data import dataset_from_args
     from neuroloc_ros.errors import NeuroLocError
-    from neuroloc_ros.evaluation.evaluate import evaluate
-    from neuroloc_ros.evaluation.report import write_report
+    from neuroloc_ros.modelfile.reader import read_metadata
 
     if args.batch_size < 1:
         raise NeuroLocError(f"--batch-size {args.batch_size} must be at least 1")
+    read_metadata(args.model)  # a file that is no model file is refused before torch loads
     test_set = dataset_from_args(args, args.split)
     train_set = dataset_from_args(args, "train") if args.baselines else None
+    from neuroloc_ros.evaluation.evaluate import evaluate
+    from neuroloc_ros.evaluation.report import write_report
+
     result = evaluate(
         args.model,
         test_set,

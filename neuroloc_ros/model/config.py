@@ -10,6 +10,9 @@ from neuroloc_ros.errors import NeuroLocError
 VARIANTS = ("posenet", "base", "hebbian", "neuroloc")
 BACKBONES = ("resnet18", "resnet34", "resnet50")
 ROTATIONS = ("logq", "r6d")
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+"""The RGB mean / std (0..1) images are normalised with unless a checkpoint records its own."""
 
 
 @dataclass(frozen=True)

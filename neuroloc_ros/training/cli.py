@@ -98,7 +98,6 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 def _cmd_train(args: argparse.Namespace) -> int:
     from neuroloc_ros.data import dataset_from_args
     from neuroloc_ros.training.config import CONFIG_NAME, load_config
-    from neuroloc_ros.training.trainer import train
 
     config = args.config
     if args.resume and (args.out / CONFIG_NAME).is_file():
@@ -108,6 +107,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     cfg = load_config(config, _overrides(args))
     train_set = dataset_from_args(args, "train")
     test_set = dataset_from_args(args, "test") if cfg.validation == "test" else None
+    from neuroloc_ros.training.trainer import train  # torch: after the config and data are checked
+
     result = train(cfg, train_set, test_set, args.out, resume=args.resume, progress=not args.quiet)
     if result.history:
         last = result.history[-1]

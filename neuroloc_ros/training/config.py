@@ -28,8 +28,7 @@ from typing import Any
 import yaml
 
 from neuroloc_ros.errors import NeuroLocError
-from neuroloc_ros.model.config import ModelConfig
-from neuroloc_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
+from neuroloc_ros.model.config import IMAGENET_MEAN, IMAGENET_STD, ModelConfig
 from neuroloc_ros.training.schedule import SCHEDULES
 
 ROBOTCAR_JITTER = (0.7, 0.7, 0.7, 0.5)
