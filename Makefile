@@ -17,10 +17,11 @@ FIND_LINKS = $(foreach d,$(sort $(PIP_FIND_LINKS) $(shell $(PYTHON) -m pip confi
 $(STAMP): requirements.lock setup.py setup.cfg package.xml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	sed -n '/^uv==/,/--hash/p' requirements.lock > $(VENV)/uv.lock
-	$(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r $(VENV)/uv.lock
-	$(VENV)/bin/uv pip install --python $(PY) --quiet --require-hashes --no-deps $(FIND_LINKS) \
-		--index-strategy unsafe-best-match -r requirements.lock \
-		|| $(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r requirements.lock
+	$(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r $(VENV)/uv.lock \
+		&& $(VENV)/bin/uv pip install --python $(PY) --quiet --require-hashes --no-deps $(FIND_LINKS) \
+			--index-strategy unsafe-best-match -r requirements.lock \
+		|| { echo "make setup: uv could not install requirements.lock; pip installs it"; \
+			$(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r requirements.lock; }
 	$(PY) -m compileall -q -j 0 -x '(py312_intrinsics|/tests/)' $(VENV)/lib > /dev/null
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)

@@ -334,8 +334,16 @@ def test_a_map_from_the_reconstruction_keeps_its_bundle_adjusted_points(capture_
     assert 100 <= len(xyz) <= len(model_xyz)
     nearest = np.min(np.linalg.norm(xyz[:, None] - model_xyz[None], axis=2), axis=1)
     assert nearest.max() < 1e-5 * np.ptp(model_xyz, axis=0).max()  # its positions, as float32
-    # each point observed by the keyframes whose keypoints lie on its track
-    assert set(site.arrays["observation_point_O"].tolist()) == set(range(len(xyz)))
+    # each observation is a keyframe whose keypoint lies on the point's track: in front of it, in the image
+    from neuroloc_ros.sitemap.geometry import camera_from_world, project
+
+    a, camera = site.arrays, site.camera
+    for point, keyframe in zip(a["observation_point_O"], a["observation_keyframe_O"], strict=True):
+        pose = camera_from_world(a["keyframe_position_K3"][keyframe], a["keyframe_orientation_K4"][keyframe])
+        (u, v), depth = (x[0] for x in project(xyz[point][None], *pose, camera.matrix()))
+        assert depth > 0
+        assert -0.5 <= u <= camera.width - 0.5
+        assert -0.5 <= v <= camera.height - 0.5
     assert set(site.build["feature_selection"]["measured"]) == {"sift+reconstruction"}
 
 

@@ -299,33 +299,61 @@ def test_keypoints_take_the_reconstructions_points_they_lie_on():
         descriptors = np.arange(len(xy) * 4, dtype=np.uint8).reshape(-1, 4) * 10
         return LocalFeatures(np.array(xy, np.float32), descriptors)
 
-    xyz = np.arange(12, dtype=np.float64).reshape(4, 3)
+    xyz = np.arange(15, dtype=np.float64).reshape(5, 3)
+    # dataset frames 0, 1, 2; the keyframes are frames 2, 0, 1 in that order
     tracks = Tracks(
         xyz_P3=xyz,
+        error_P=np.array([0.5, 0.5, 0.5, 0.5, 9.0]),  # point 4 reprojects badly in the reconstruction
         pixels=[
-            np.array([[10.2, 10.0], [50.0, 51.4], [200.0, 200.0]]),
             np.array([[30.0, 30.0]]),
             np.zeros((0, 2)),
+            np.array([[10.2, 10.0], [50.0, 51.4], [200.0, 200.0], [100.0, 100.0]]),
         ],
-        point=[np.array([0, 1, 2]), np.array([1]), np.zeros(0, np.int64)],
+        point=[np.array([1]), np.zeros(0, np.int64), np.array([0, 1, 2, 4])],
     )
     first = keypoints((10.0, 10.0), (10.5, 10.0), (50.0, 50.0), (100.0, 100.0))
     second = keypoints((30.5, 30.0))
     points = points_from_tracks(
         [first, second, keypoints((5.0, 5.0))],
-        np.array([0, 1, 2]),
+        np.array([2, 0, 1]),
         tracks,
         lens=(PinholeCamera(100.0, 100.0, 160.0, 120.0, 320, 240), Distortion()),
         norm=cv2.NORM_L2,
     )
-    # observation 0 takes the nearer of two keypoints, 2 and point 3 have no keypoint on them
+    # observation 0 takes the nearer of two keypoints; points 2 and 3 have no keypoint on them, and
+    # point 4 is not taken
     np.testing.assert_array_equal(points.xyz_P3, xyz[[0, 1]])
     observed = zip(points.observation_point_O.tolist(), points.observation_keyframe_O.tolist(), strict=True)
-    assert sorted(observed) == [
-        (0, 0),
-        (1, 0),
-        (1, 1),
-    ]
+    assert sorted(observed) == [(0, 0), (1, 0), (1, 1)]
     np.testing.assert_array_equal(points.descriptors_PD[0], first.descriptors_ND[0])
     mean = (first.descriptors_ND[2].astype(float) + second.descriptors_ND[0]) / 2
     np.testing.assert_array_equal(points.descriptors_PD[1], np.rint(mean))
+
+
+def test_a_calibration_map_triangulates_the_reconstructions_tracks_anew():
+    import cv2
+
+    from msg_adapters.camera import Distortion, PinholeCamera
+    from neuroloc_ros.sitemap.features import LocalFeatures
+    from neuroloc_ros.sitemap.geometry import camera_from_world, project
+    from neuroloc_ros.sitemap.reconstruction import Tracks, points_from_tracks
+
+    camera = PinholeCamera(200.0, 200.0, 160.0, 120.0, 320, 240)
+    truth = np.array([[0.3, -0.2, 4.0], [-0.5, 0.4, 5.0]])
+    positions = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    orientations = np.array([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])  # looking along +z
+    k, views = camera.matrix(), zip(positions, orientations, strict=True)
+    pixels = [project(truth, *camera_from_world(p, q), k)[0] for p, q in views]
+    features = [LocalFeatures(px.astype(np.float32), np.full((2, 4), 7, np.uint8)) for px in pixels]
+    adjusted = truth + 0.05  # what a bundle adjustment with other frames made of them
+    tracks = Tracks(adjusted, np.zeros(2), pixels, [np.array([0, 1])] * 2)
+    common = {"lens": (camera, Distortion()), "norm": cv2.NORM_L2}
+    kept = points_from_tracks(features, np.array([0, 1]), tracks, **common)
+    np.testing.assert_allclose(kept.xyz_P3, adjusted)
+    anew = points_from_tracks(features, np.array([0, 1]), tracks, **common, poses=(positions, orientations))
+    np.testing.assert_allclose(anew.xyz_P3, truth, atol=1e-3)
+    # a track seen by one keyframe has nothing to triangulate from
+    alone = points_from_tracks(
+        features[:1], np.array([0]), tracks, **common, poses=(positions[:1], orientations[:1])
+    )
+    assert len(alone) == 0

@@ -113,9 +113,13 @@ _LAST_EXPORT: dict[str, onnx.ModelProto] = {}
 the fp32 and int8 files of one network (bench model, export twice) trace it once."""
 
 
-def _identity(module: nn.Module, float32: bool) -> str:
+def _identity(module: nn.Module, float32: bool) -> str | None:
+    """The key of `module` in _LAST_EXPORT; None (not cached) when it does not pickle."""
     pickled = io.BytesIO()
-    torch.save(module, pickled)
+    try:
+        torch.save(module, pickled)
+    except Exception:  # a hook or attribute pickle refuses: export it anew each time
+        return None
     return hashlib.sha256(pickled.getvalue() + bytes([float32])).hexdigest()
 
 
@@ -130,13 +134,15 @@ def export_network(module: ExportedNeuroLoc, *, float32: bool) -> onnx.ModelProt
     if module.bf16:
         raise NeuroLocError("an ONNX file is exported from the float32 network, not from bf16")
     identity = _identity(module.eval(), float32)
-    if identity not in _LAST_EXPORT:
+    if identity is None or identity not in _LAST_EXPORT:
         if float32:
             module = copy.deepcopy(module)._apply(lambda t: t.float() if t.dtype == torch.float64 else t)
         wrapper = _PoseOutputs(module.eval()).eval()
         size = module.input_size
         exported = torch_to_onnx(wrapper, torch.zeros(2, 3, size, size), wrapper.names)
         _LAST_EXPORT.clear()
+        if identity is None:
+            return exported
         _LAST_EXPORT[identity] = exported
     model = onnx.ModelProto()
     model.CopyFrom(_LAST_EXPORT[identity])

@@ -164,16 +164,25 @@ class _Keyframes:
     tracks: Tracks | None
     """The reconstruction's tracks the points come from; None: triangulated."""
 
-    def points(self, subset: NDArray[np.int64], progress: bool, desc: str) -> Points:
-        """The points of the keyframes `subset` (indices into this build's keyframes)."""
+    def points(
+        self, subset: NDArray[np.int64], progress: bool, desc: str, *, held_out: bool = False
+    ) -> Points:
+        """The points of the keyframes `subset` (indices into this build's keyframes).
+
+        `held_out`: a calibration map (frames held out of it are measured against it): points from a
+        reconstruction are triangulated anew from the keyframes, not taken as adjusted with those frames.
+        """
         frames = self.frames_K[subset]
         if self.tracks is not None:
+            poses = (self.dataset.positions()[frames], self.dataset.orientations()[frames])
             return points_from_tracks(
                 [self.features[i] for i in subset.tolist()],
                 frames,
                 self.tracks,
                 lens=(self.camera, self.distortion),
                 norm=NORMS[self.feature],
+                poses=poses if held_out else None,
+                max_error_px=self.options.triangulation.max_error_px,
             )
         bar = _bar(len(subset), desc, progress)
         points = triangulate_keyframes(
@@ -443,7 +452,9 @@ class _Build:
         subset = _away_from(self.frames, held, self.dataset, self.spacing, self.options)
         if len(subset) < 2 or not chosen:
             return 0
-        points = keyframes.points(subset, self.progress, f"triangulating ({desc} calibration map)")
+        points = keyframes.points(
+            subset, self.progress, f"triangulating ({desc} calibration map)", held_out=True
+        )
         if len(points) == 0:
             return 0
         refiner = Refiner(keyframes.site_map(subset, points, {}, {}, scale), RefineOptions())
