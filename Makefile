@@ -22,8 +22,8 @@ $(STAMP): requirements.lock setup.py setup.cfg package.xml
 			--index-strategy unsafe-best-match -r requirements.lock \
 		|| { echo "make setup: uv could not install requirements.lock; pip installs it"; \
 			$(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r requirements.lock; }
-	$(PY) -m compileall -q -j 0 -x '(py312_intrinsics|/tests/)' $(VENV)/lib > /dev/null
-	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(PY) -m compileall -q -j 0 -x '(py312_intrinsics|/tests/)' $(VENV)/lib > /dev/null & \
+		$(PY) -m pip install --quiet --no-deps --no-build-isolation -e . && wait $$!
 	touch $(STAMP)
 
 # pytest-xdist workers; a test module runs whole on one worker (its module fixtures: nodes, maps),
