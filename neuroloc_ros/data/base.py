@@ -69,6 +69,11 @@ its colour conversion and a copy), read from a PNG's or JPEG's header before it 
 _HEADER_BYTES = 1 << 18
 
 
+def metric_units(units: object) -> bool:
+    """Whether a dataset's `units` (its info's, a model's dataset record's; None: not recorded) are metres."""
+    return units is None or str(units).startswith("metres")
+
+
 def image_file_header_size(path: Path) -> tuple[int, int] | None:
     """(width, height) from a PNG or JPEG file's header without decoding it; None for other formats.
 

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from msg_adapters.pose import wxyz_to_xyzw
+from neuroloc_ros.data.base import metric_units
 from neuroloc_ros.evaluation.metrics import (
     THRESHOLDS,
     FrameResults,
@@ -144,7 +145,7 @@ def format_table(summary: Mapping[str, Any]) -> str:
     """
     scene = summary["scene"]
     units = summary.get("meta", {}).get("dataset", {}).get("units")
-    metric = units is None or str(units).startswith("metres")
+    metric = metric_units(units)
     unit = "m" if metric else "u"
     keys = [threshold_name(m, d) for m, d in THRESHOLDS]
     header = ["Method", f"{scene} median", "mean", *[k.replace("_", "/") for k in keys], "grid acc"]

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from msg_adapters.camera import PinholeCamera
+from neuroloc_ros.data.base import metric_units
 from neuroloc_ros.errors import NeuroLocError, first_line
 from neuroloc_ros.modelfile.localizer import LoadLog, Localizer
 from neuroloc_ros.node.params import MAX_THREADS, NodeSettings, parameter_specs
@@ -104,7 +105,7 @@ def _load_localizer(settings: NodeSettings, log: LoadLog) -> Localizer:
         raise NeuroLocError(f"{settings.model_path}: test inference failed ({first_line(exc)})") from None
     localizer.set_online_memory(settings.online_memory)
     units = (localizer.metadata.get("dataset") or {}).get("units")
-    if units is not None and not str(units).startswith("metres"):
+    if not metric_units(units):
         log(logging.WARNING, f"{settings.model_path}: poses in its training set's units, not metres: {units}")
     return localizer
 

@@ -174,14 +174,16 @@ class _Keyframes:
         """
         frames = self.frames_K[subset]
         if self.tracks is not None:
-            poses = (self.dataset.positions()[frames], self.dataset.orientations()[frames])
+            poses = None
+            if held_out:  # triangulated anew from the keyframes' poses
+                poses = (self.dataset.positions()[frames], self.dataset.orientations()[frames])
             return points_from_tracks(
                 [self.features[i] for i in subset.tolist()],
                 frames,
                 self.tracks,
                 lens=(self.camera, self.distortion),
                 norm=NORMS[self.feature],
-                poses=poses if held_out else None,
+                poses=poses,
                 max_error_px=self.options.triangulation.max_error_px,
             )
         bar = _bar(len(subset), desc, progress)

@@ -73,15 +73,16 @@ def read_tracks(dataset: PoseDataset) -> Tracks | None:
     xyz = np.array([p.xyz for p in points3d], dtype=np.float64).reshape(-1, 3)
     error = np.array([p.error for p in points3d], dtype=np.float64)
     by_path = {folder / image.name: image for image in reconstruction.images.values() if image.has_pose}
+    first = dataset.frames[0].image
+    camera = reconstruction.cameras[by_path[first].camera_id]
+    if (size := image_size(first)) != (camera.width, camera.height):
+        raise NeuroLocError(
+            f"{first}: {size} pixels, not the {camera.width} x {camera.height} of {model}'s camera: "
+            "its points need the images it was made from (--points triangulate)"
+        )
     pixels, points = [], []
     for frame in dataset.frames:
         image = by_path[frame.image]
-        camera = reconstruction.cameras[image.camera_id]
-        if len(pixels) == 0 and image_size(frame.image) != (camera.width, camera.height):
-            raise NeuroLocError(
-                f"{frame.image}: {image_size(frame.image)} pixels, not the {camera.width} x {camera.height} "
-                f"of {model}'s camera: its points need the images it was made from (--points triangulate)"
-            )
         observed = [p for p in image.points2D if p.has_point3D()]
         pixels.append(np.array([p.xy for p in observed], dtype=np.float64).reshape(-1, 2) - PIXEL_CENTRE)
         points.append(np.array([index_of[p.point3D_id] for p in observed], dtype=np.int64))
