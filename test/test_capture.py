@@ -22,39 +22,27 @@ pytestmark = pytest.mark.slow  # structure from motion (pycolmap)
 
 pytest.importorskip("pycolmap")
 
-FRAMES, SIZE = 80, (320, 240)
-SEGMENT = range(28, 62)
-"""The frames of the rendered loop that SIFT reconstructs as one model (the others face bare walls)."""
-KNOWN = [
-    "--camera-model",
-    "PINHOLE",
-    "--camera-params",
-    "292.5,292.5,160.5,120.5",
-    "--peak-threshold",
-    "0.004",
-]
-"""synth.json's K at 320 x 240 in COLMAP's pixel convention, and more features from flat textures."""
+FRAMES, SIZE = 40, (320, 240)
+KNOWN = ["--camera-model", "PINHOLE", "--camera-params", "292.5,292.5,160.5,120.5"]
+"""synth.json's K at 320 x 240 in COLMAP's pixel convention."""
+FAST = ["--max-features", "1024", "--exhaustive-max", "0"]
+"""1,024 SIFT features and sequential matching: a third of the defaults' time on these small images."""
 SFM_UNITS = "scale unknown: poses in SfM units"
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A rendered room, one loop of 80 frames at 320 x 240, also as a bag with its ground truth.
-
-    segment/ holds SEGMENT's images of it.
-    """
+    """A rendered room with the grain of real surfaces, one loop of 40 frames at 320 x 240, also as a
+    bag with its ground truth."""
     from neuroloc_ros.synth.generate import BagOptions, SynthConfig, generate
+    from neuroloc_ros.synth.scene import SceneOptions
 
     out = tmp_path_factory.mktemp("capture") / "scene"
     config = SynthConfig(
         seed=6, frames=FRAMES, width=SIZE[0], height=SIZE[1], train_sequences=1, test_sequences=1,
-        bag=BagOptions(sequences=(1,)),
+        bag=BagOptions(sequences=(1,)), scene=SceneOptions(photo_texture=True),
     )  # fmt: skip
     generate(config, out, progress=False)
-    (out / "segment").mkdir()
-    for i in SEGMENT:
-        name = f"frame-{i:06d}.color.png"
-        shutil.copy(out / "seq-01" / name, out / "segment" / name)
     return out
 
 
@@ -86,11 +74,11 @@ def compare(captured: list, truth: list, key=lambda f: f.image.name) -> dict[str
     target = np.stack([ref[n].position for n in names])
     scale, rotation, translation = umeyama(source, target)
     residuals = np.linalg.norm(scale * source @ rotation.T + translation - target, axis=1)
-    rotations = rotation_errors_deg(
-        np.stack([quat_to_matrix(est[n].orientation_wxyz) for n in names]),
-        np.stack([quat_to_matrix(ref[n].orientation_wxyz) for n in names]),
-        rotation,
-    )
+    estimated = np.stack([quat_to_matrix(est[n].orientation_wxyz) for n in names])
+    reference = np.stack([quat_to_matrix(ref[n].orientation_wxyz) for n in names])
+    # the frame's rotation from the rotations: centres on a flat loop leave its tilt to their noise
+    u, _, vt = np.linalg.svd(np.einsum("nij,nkj->ik", reference, estimated))
+    rotations = rotation_errors_deg(estimated, reference, u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt)
     extent = float(np.ptp(target, axis=0).max())
     return {
         "scale": scale,
@@ -103,7 +91,7 @@ def compare(captured: list, truth: list, key=lambda f: f.image.name) -> dict[str
 @pytest.fixture(scope="module")
 def folder_capture(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("captured") / "room"
-    code = main(["capture", str(scene / "segment"), str(out), *KNOWN, "--threads", "1", "--json"])
+    code = main(["capture", str(scene / "seq-01"), str(out), *KNOWN, *FAST, "--threads", "1", "--json"])
     assert code == 0
     return out, json.loads((out / "capture.json").read_text())
 
@@ -112,17 +100,16 @@ def test_a_folder_registers_and_lands_near_the_true_poses(
     folder_capture: tuple[Path, dict], scene: Path
 ) -> None:
     out, record = folder_capture
-    assert record["registered"] >= 0.6 * len(SEGMENT)  # SIFT on this rendered room: see the report
-    assert record["mean_reprojection_error_px"] < 1.5
-    assert record["mean_track_length"] > 2.5
+    assert record["registered"] >= 0.95 * FRAMES  # issue 25's goals: >= 95 %, 1 % of the extent, 0.5 deg
+    assert record["mean_reprojection_error_px"] < 0.5
+    assert record["mean_track_length"] > 3.0
     truth = seq_01(scene)
     for fmt in ("colmap", "nerfstudio"):
         errors = compare(all_frames(fmt, out), truth)
         assert errors["matched"] == record["registered"]
-        # measured on this 320 x 240 rendered room: 4 % of the extent, 7 degrees at worst (the llff
-        # sample below holds the real-image goal of 1 degree)
-        assert errors["rmse_share"] < 0.08, (fmt, errors)
-        assert errors["rotation_deg"] < 12.0, (fmt, errors)
+        # the 600 training images of the demo room at 640 x 480: 0.02 %, 0.03 deg at worst (docs/datasets.md)
+        assert errors["rmse_share"] < 0.01, (fmt, errors)
+        assert errors["rotation_deg"] < 0.5, (fmt, errors)
 
 
 def test_the_dataset_says_its_scale_is_unknown(folder_capture: tuple[Path, dict], capsys) -> None:
@@ -154,9 +141,7 @@ def test_colmap_and_nerfstudio_readings_agree(folder_capture: tuple[Path, dict])
 
 def test_a_bag_with_ground_truth_gives_metric_poses(scene: Path, tmp_path: Path, capsys) -> None:
     bag = str(scene / "bags" / "seq-01")  # its CameraInfo gives the known K
-    # this small rendered room reconstructs to ~10 % of the path's extent: the default 2 % bound refuses it
-    extra = ["--peak-threshold", "0.004", "--min-registered", "0.3", "--max-scale-residual", "0.2"]
-    code, summary = capture(capsys, bag, str(tmp_path / "room"), *extra)
+    code, summary = capture(capsys, bag, str(tmp_path / "room"), *FAST)  # the default 2 % residual bound
     assert code == 0, summary
     assert isinstance(summary, dict)
     assert summary["units"].startswith("metres (Sim(3) to /ground_truth/pose")
@@ -165,15 +150,17 @@ def test_a_bag_with_ground_truth_gives_metric_poses(scene: Path, tmp_path: Path,
     pairs = [
         (captured[f"frame-{i:06d}.png"], f) for i, f in enumerate(truth) if f"frame-{i:06d}.png" in captured
     ]
-    assert len(pairs) >= 0.3 * FRAMES
-    residuals = [np.linalg.norm(mine.position - true.position) for mine, true in pairs]
-    extent = float(np.ptp(np.stack([f.position for f in truth]), axis=0).max())
-    assert np.sqrt(np.mean(np.square(residuals))) < 0.2 * extent  # metric, in the ground truth's frame
+    assert len(pairs) >= 0.95 * FRAMES
+    mine = np.stack([m.position for m, _ in pairs])
+    true = np.stack([t.position for _, t in pairs])
+    extent = float(np.ptp(true, axis=0).max())
+    assert np.sqrt(np.mean(np.sum((mine - true) ** 2, axis=1))) < 0.01 * extent  # metric, in its frame
+    assert umeyama(mine, true)[0] == pytest.approx(1.0, abs=0.02)  # the true scale within 2 %
     rotations = rotation_errors_deg(
-        np.stack([quat_to_matrix(mine.orientation_wxyz) for mine, _ in pairs]),
-        np.stack([quat_to_matrix(true.orientation_wxyz) for _, true in pairs]),
+        np.stack([quat_to_matrix(m.orientation_wxyz) for m, _ in pairs]),
+        np.stack([quat_to_matrix(t.orientation_wxyz) for _, t in pairs]),
     )
-    assert np.median(rotations) < 10.0
+    assert np.median(rotations) < 1.0  # the frame's tilt from the centres of a small, flat loop
     assert main(["data", "info", "colmap", str(tmp_path / "room"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["units"].startswith("metres")
 
@@ -183,16 +170,16 @@ def test_scale_from_a_measured_distance(
 ) -> None:
     truth = by_name(seq_01(scene))
     registered = sorted(f.image.name for f in all_frames("colmap", folder_capture[0]))
-    a, b = registered[0], registered[-1]
+    a, b = registered[0], registered[len(registered) // 2]  # across the loop (its ends meet)
     metres = float(np.linalg.norm(truth[a].position - truth[b].position))
     images = folder_capture[0] / "images"
     scale = ["--scale-from", a, b, f"{metres:.6f}"]
-    code, summary = capture(capsys, str(images), str(tmp_path / "room"), *KNOWN, *scale)
+    code, summary = capture(capsys, str(images), str(tmp_path / "room"), *KNOWN, *FAST, *scale)
     assert code == 0, summary
     assert isinstance(summary, dict)
     assert summary["units"] == f"metres (--scale-from {a} {b} {metres:g} m)"
     errors = compare(all_frames("colmap", tmp_path / "room"), list(truth.values()))
-    assert errors["scale"] == pytest.approx(1.0, abs=0.06)  # exact for the two; the rest as reconstructed
+    assert errors["scale"] == pytest.approx(1.0, abs=0.02)  # exact for the two; the rest as reconstructed
 
 
 def refused(capsys, source: Path, out: Path, *extra: str) -> str:

@@ -160,6 +160,26 @@ def test_bag_holds_images_camera_info_and_ground_truth_at_fixed_rate(
         assert rotation_error_deg(orientation, matrix_to_quat(matrix[:3, :3])) < 1e-4
 
 
+def sift_count(path: Path) -> int:
+    return len(cv2.SIFT_create().detect(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)))
+
+
+def test_photo_texture_keeps_the_room_and_paths_and_gives_local_features_to_every_surface(tmp_path: Path):
+    args = ("--frames", "6", "--size", "320x240", "--train-sequences", "1")
+    plain, photo = synth(tmp_path / "plain", *args), synth(tmp_path / "photo", *args, "--photo-texture")
+    meta = [json.loads((out / "synth.json").read_text()) for out in (plain, photo)]
+    assert meta[0]["scene"] == meta[1]["scene"]
+    assert meta[0]["lighting"] == meta[1]["lighting"]
+    assert meta[1]["config"]["scene"]["photo_texture"] is True
+    for split in ("train", "test"):
+        frames = [open_dataset("7scenes", out, split=split).frames for out in (plain, photo)]
+        assert [f.position.tolist() for f in frames[0]] == [f.position.tolist() for f in frames[1]]
+    images = {out.name: sorted(out.glob("seq-*/*.color.png")) for out in (plain, photo)}
+    counts = {name: [sift_count(f) for f in files] for name, files in images.items()}
+    for photo_count, plain_count in zip(counts["photo"], counts["plain"], strict=True):  # the same view
+        assert photo_count > max(500, 2.5 * plain_count), counts  # grain on walls, floor, ceiling, boxes
+
+
 def test_bad_arguments_end_in_one_line_and_exit_2(tmp_path: Path):
     used = tmp_path / "used"
     used.mkdir()
@@ -167,6 +187,7 @@ def test_bad_arguments_end_in_one_line_and_exit_2(tmp_path: Path):
     for args, message in (
         ([str(used)], "exists and is not an empty folder"),
         ([str(tmp_path / "new"), "--bag", "--bag-sequences", "7"], "--bag-sequences [7]"),
+        ([str(tmp_path / "new"), "--photo-texture", "--textureless"], "--photo-texture would break"),
     ):
         result = subprocess.run(
             [sys.executable, "-m", "neuroloc_ros.cli", "synth", *args, "--frames", "1", "--size", "16x16"],

@@ -59,6 +59,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     hard.add_argument("--repeated-texture", action="store_true", help="all walls one 1 m periodic pattern")
     hard.add_argument("--textureless", action="store_true", help="walls, floor and ceiling in flat colours")
     hard.add_argument("--lighting-change", action="store_true", help="a different light for every sequence")
+    parser.add_argument(
+        "--photo-texture",
+        action="store_true",
+        help="the fine grain of real surfaces on every texture, for structure from motion and the site map "
+        "(same room, boxes and paths as without)",
+    )
     bag = parser.add_argument_group("ROS 2 bags (OUT/bags/seq-XX)")
     bag.add_argument("--bag", action="store_true", help="also write bags of --bag-sequences")
     bag.add_argument(
@@ -101,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         scene=SceneOptions(
             repeated_texture=args.repeated_texture,
             textureless=args.textureless,
+            photo_texture=args.photo_texture,
             boxes=args.boxes,
             markers=args.markers,
         ),

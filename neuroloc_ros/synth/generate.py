@@ -70,6 +70,8 @@ def check_config(config: SynthConfig, out: Path) -> None:
         raise NeuroLocError(f"{out}: need at least one training and one test sequence")
     if config.fps <= 0:
         raise NeuroLocError(f"{out}: --fps must be positive")
+    if config.scene.photo_texture and (config.scene.repeated_texture or config.scene.textureless):
+        raise NeuroLocError(f"{out}: --photo-texture would break --repeated-texture and --textureless")
     if config.bag is not None:
         known = set(config.train + config.test)
         unknown = sorted(set(config.bag.sequences) - known)

@@ -54,10 +54,16 @@ class Lighting:
 
 @dataclass(frozen=True)
 class SceneOptions:
-    """The paper's hard cases: repeated wall texture, textureless room surfaces."""
+    """The paper's hard cases (repeated wall texture, textureless room surfaces), or photo-like detail.
+
+    photo_texture adds the fine grain of real surfaces to every texture (textures.photo_detail), for
+    what local features need: structure from motion and the site map. It is drawn after everything
+    else from the scene's stream, so the room, boxes, markers, light and paths stay those of the seed.
+    """
 
     repeated_texture: bool = False
     textureless: bool = False
+    photo_texture: bool = False
     boxes: int = 8
     markers: int = 6
 
@@ -168,13 +174,16 @@ def build_scene(rng: np.random.Generator, options: SceneOptions) -> Scene:
     boxes = _place_boxes(rng, room, region, options.boxes, first_material=len(room_textures))
     box_textures = [textures.box(rng, TEXTURE_SIZE, TEXELS_PER_M) for _ in boxes]
     markers = _place_markers(rng, room, options.markers)
+    atlas = room_textures + box_textures
+    if options.photo_texture:
+        atlas = [textures.photo_detail(rng, texture) for texture in atlas]
     return Scene(
         size=tuple(float(v) for v in room),
         face_materials=tuple(range(len(FACES))),
         boxes=tuple(boxes),
         markers=tuple(markers),
         camera_region=tuple(float(v) for v in region),
-        atlas=np.stack(room_textures + box_textures),
+        atlas=np.stack(atlas),
     )
 
 

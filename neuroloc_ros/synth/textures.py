@@ -135,6 +135,25 @@ def repeated(rng: np.random.Generator, size: int, texels_per_m: float, period_m:
     return _to_uint8(np.tile(image, (reps, reps, 1))[:size, :size])
 
 
+def photo_detail(rng: np.random.Generator, texture: Texture) -> Texture:
+    """The texture with the fine detail of a real surface (plaster grain, stains, scuffs) on top.
+
+    Painted walls and boards in photographs have structure at every scale down to the pixel, which
+    is what SIFT and ORB find and match; the procedural layers above stop at about 17 cm. This
+    multiplies in value noise of 2 to 16 texels (1.5 to 12 cm) and scatters small dark and light
+    speckles, a few per 10 cm square, so that every patch of every surface is distinctive.
+    """
+    size = texture.shape[0]
+    shade = np.ones((size, size), np.float32)
+    for cells, weight in ((size // 16, 0.18), (size // 8, 0.16), (size // 4, 0.14), (size // 2, 0.12)):
+        shade += weight * (_noise(rng, size, cells) - 0.5) * 2.0
+    for sigma, count in ((0.8, size * size // 50), (1.6, size * size // 400)):
+        speckles = np.zeros((size, size), np.float32)
+        speckles[rng.integers(0, size, count), rng.integers(0, size, count)] = rng.uniform(-1.0, 0.8, count)
+        shade += 3.0 * sigma**2 * cv2.GaussianBlur(speckles, (0, 0), sigma)
+    return _to_uint8(texture.astype(np.float32) / 255.0 * shade.clip(0.3, 1.6)[..., None])
+
+
 def flat(rng: np.random.Generator, size: int) -> Texture:
     """A uniform colour (the textureless hard case)."""
     colour = _colour(rng, (0.0, 0.15), (0.6, 0.85))
