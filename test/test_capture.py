@@ -169,12 +169,14 @@ def test_scale_from_a_measured_distance(
     folder_capture: tuple[Path, dict], scene: Path, tmp_path: Path, capsys
 ) -> None:
     truth = by_name(seq_01(scene))
-    registered = sorted(f.image.name for f in all_frames("colmap", folder_capture[0]))
-    a, b = registered[0], registered[len(registered) // 2]  # across the loop (its ends meet)
+    half = tmp_path / "half"  # the first half of the loop: its two ends are far apart
+    half.mkdir()
+    for name in sorted(f.image.name for f in all_frames("colmap", folder_capture[0]))[: FRAMES // 2]:
+        shutil.copy(folder_capture[0] / "images" / name, half / name)
+    a, b = sorted(p.name for p in half.iterdir())[:: FRAMES // 2 - 1]
     metres = float(np.linalg.norm(truth[a].position - truth[b].position))
-    images = folder_capture[0] / "images"
     scale = ["--scale-from", a, b, f"{metres:.6f}"]
-    code, summary = capture(capsys, str(images), str(tmp_path / "room"), *KNOWN, *FAST, *scale)
+    code, summary = capture(capsys, str(half), str(tmp_path / "room"), *KNOWN, *FAST, *scale)
     assert code == 0, summary
     assert isinstance(summary, dict)
     assert summary["units"] == f"metres (--scale-from {a} {b} {metres:g} m)"
@@ -302,6 +304,7 @@ def capture_maps(folder_capture: tuple[Path, dict], tiny_model: Path, tmp_path_f
     maps = {}
     for points in ("reconstruction", "auto"):
         command = ["map", "build", "colmap", str(out), "--model", str(tiny_model), "--feature", "sift"]
+        command += ["--max-features", "300"]  # of 2,000 by default: these images have grain everywhere
         printed = io.StringIO()
         with contextlib.redirect_stdout(printed):
             code = main([*command, "--points", points, "--quiet", "-o", str(folder / f"{points}.map")])
