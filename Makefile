@@ -26,11 +26,11 @@ $(STAMP): requirements.lock setup.py setup.cfg package.xml
 		$(PY) -m pip install --quiet --no-deps --no-build-isolation -e . && wait $$!
 	touch $(STAMP)
 
-# pytest-xdist workers, one more than the cores: node tests wait on DDS and on the clock (10 Hz
-# replays) while another worker computes (pytest 6 min 54 s on 3 workers against 7 min 23 s on 2, a
-# 2-core AVX2 EPYC). A test module runs whole on one worker (its module fixtures: nodes, maps), the
-# longest first (test/conftest.py's LONGEST_FIRST, not xdist's order by test count).
-JOBS ?= $(shell echo $$(( $$(nproc) + 1 )))
+# pytest-xdist workers; a test module runs whole on one worker (its module fixtures: nodes, maps),
+# the longest first (test/conftest.py's LONGEST_FIRST, not xdist's order by test count). Three
+# workers on 2 cores measured 6 min 53 s and 8 min 26 s of pytest against two's 7 min 23 s and
+# 7 min 42 s at nearly the same commits (2-core AVX2 EPYC, 2026-12-22): no steady gain, so two.
+JOBS ?= 2
 PYTEST := $(PY) -m pytest -q -n $(JOBS) --dist loadfile --no-loadscope-reorder
 
 # mypy (20 s on one core) runs beside pytest, whose workers wait on nodes and processes part of the

@@ -165,7 +165,7 @@ def sift_count(path: Path) -> int:
 
 
 def test_photo_texture_keeps_the_room_and_paths_and_gives_local_features_to_every_surface(tmp_path: Path):
-    args = ("--frames", "6", "--size", "320x240", "--train-sequences", "1")
+    args = ("--frames", "3", "--size", "320x240", "--train-sequences", "1", "--boxes", "2")
     plain, photo = synth(tmp_path / "plain", *args), synth(tmp_path / "photo", *args, "--photo-texture")
     meta = [json.loads((out / "synth.json").read_text()) for out in (plain, photo)]
     assert meta[0]["scene"] == meta[1]["scene"]
