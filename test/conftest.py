@@ -108,6 +108,20 @@ def sample_data() -> Path:
 
 # Every process a test starts inherits loopback-only discovery.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# A pytest-xdist worker beside others, and every process its tests start, run torch on one thread
+# unless the caller set a count: two workers' processes of two threads each on two cores compete for
+# them (the whole suite: 13 min 10 s of CPU against 15 min 13 s). A set OMP_NUM_THREADS turns the
+# Localizer's thread probe off; the tests of the probe unset it (`probing_threads`).
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+@pytest.fixture(scope="module")
+def probing_threads() -> Iterator[None]:
+    """OMP_NUM_THREADS unset while the module runs: the processes it starts probe their threads."""
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+        yield
 
 
 def _claim_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:

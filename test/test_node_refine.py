@@ -23,7 +23,10 @@ PROBED = "inference threads, the fewest within 10 % of the fastest at load"
 
 
 @pytest.fixture(scope="module")
-def probe(ros_domain_module: int, tiny_model: Path, built: tuple[Path, str]) -> Iterator[Probe]:
+def probe(
+    ros_domain_module: int, tiny_model: Path, built: tuple[Path, str], probing_threads: None
+) -> Iterator[Probe]:
+    del probing_threads  # the map swap to none below loads the model again: its threads probed anew
     args = ["-p", f"model_path:={tiny_model}", "-p", f"map_path:={built[0]}", "-p", "image_qos:=reliable"]
     with serving(ros_domain_module, *args) as probe:
         probe.unrefined = {}
