@@ -67,6 +67,19 @@ ADVERSARIAL = {
 }
 
 
+class OneByOne(nn.Module):
+    """Each row of a batch written on its own, in order, as online frames are: the loop in TorchScript."""
+
+    def __init__(self, storage: HebbianStorage) -> None:
+        super().__init__()
+        self.storage = storage
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        for i in range(features.shape[0]):
+            self.storage(features[i : i + 1], write=True)
+        return self.storage.memory
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", sorted(ADVERSARIAL))
 def test_memory_stays_finite_and_bounded_over_10000_adversarial_writes_for_every_eta(kind):
@@ -75,13 +88,11 @@ def test_memory_stays_finite_and_bounded_over_10000_adversarial_writes_for_every
     for eta_max, raw in ((1e-4, -20.0), (0.1, 0.0), (1.0, 0.0), (1.0, 30.0)):
         storage = HebbianStorage(D, eta_max=eta_max)
         storage.eta_raw.data.fill_(raw)
-        module = torch.jit.script(storage)  # as a model file runs it, online (twice the eager speed)
+        module = torch.jit.script(OneByOne(storage))  # scripted, as a model file runs it online
         with torch.inference_mode():
             for _ in range(10_000 // 500):
-                for f in ADVERSARIAL[kind](g, 500).split(1):
-                    module(f, write=True)
-                rows = module.memory.norm(dim=1)
-                assert torch.isfinite(module.memory).all(), (kind, eta_max, raw)
+                rows = module(ADVERSARIAL[kind](g, 500)).norm(dim=1)
+                assert torch.isfinite(module.storage.memory).all(), (kind, eta_max, raw)
                 assert rows.max().item() <= 1.0 + 1e-4, (kind, eta_max, raw, rows.max().item())
 
 
