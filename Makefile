@@ -11,9 +11,8 @@ setup: $(STAMP)
 # uv (pinned in the lock, bootstrapped by pip) unpacks the wheels in parallel: 3 s against pip's 48 s
 # on a 2-core AVX2 EPYC (2026-12-22, wheels cached); pip installs them if uv cannot. uv reads no
 # pip.conf, so pip's find-links (a local wheel folder, as for torch's +cpu build) are handed on.
-# compileall byte-compiles on every core (the environment may forbid writing .pyc at import); left
-# out: test folders, torch's one test helper in 3.12 syntax (3.11 cannot compile it), and the packages
-# that nothing here imports (pip, setuptools, pandas, networkx, fontTools: 1,200 of 9,500 .pyc, 3 s of 30).
+# compileall byte-compiles on every core (the environment may forbid writing .pyc at import); test
+# folders are left out, and torch's one test helper in 3.12 syntax, which 3.11 cannot compile.
 FIND_LINKS = $(foreach d,$(sort $(PIP_FIND_LINKS) $(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null)),--find-links $(d))
 $(STAMP): requirements.lock setup.py setup.cfg package.xml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,7 +22,7 @@ $(STAMP): requirements.lock setup.py setup.cfg package.xml
 			--index-strategy unsafe-best-match -r requirements.lock \
 		|| { echo "make setup: uv could not install requirements.lock; pip installs it"; \
 			$(PY) -m pip install --quiet --no-compile --require-hashes --no-deps -r requirements.lock; }
-	$(PY) -m compileall -q -j 0 -x '(py312_intrinsics|/tests/|/site-packages/(pip|setuptools|pandas|networkx|fontTools)/)' $(VENV)/lib > /dev/null & \
+	$(PY) -m compileall -q -j 0 -x '(py312_intrinsics|/tests/)' $(VENV)/lib > /dev/null & \
 		$(PY) -m pip install --quiet --no-deps --no-build-isolation -e . && wait $$!
 	touch $(STAMP)
 
