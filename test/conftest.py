@@ -25,42 +25,41 @@ SLOW_FIXTURES = frozenset({"built"})  # a map build
 
 
 # The modules by their time, longest first (the sum of their tests' --durations on a 2-core EPYC,
-# this release; the rest take under 4 s). pytest-xdist (`--no-loadscope-reorder`, the Makefile) hands
-# whole modules out in this order to whichever worker is free: a long one handed out last would
-# keep one worker busy while the other idles.
+# this release, a fresh clone; the rest take under 4 s). pytest-xdist (`--no-loadscope-reorder`, the
+# Makefile) hands whole modules out in this order to whichever worker is free: a long one handed out
+# last would keep one worker busy while the other idles.
 LONGEST_FIRST = (
-    "test_node.py",  # 64 s
-    "test_hostile_round4.py",  # 63 s
-    "test_node_safety.py",  # 59 s
-    "test_map_scale.py",  # 58 s
+    "test_capture.py",  # 84 s (more with ../shared: the llff sample)
+    "test_hostile_round4.py",  # 73 s
+    "test_node.py",  # 66 s
+    "test_node_safety.py",  # 55 s
     "test_hostile_round3.py",  # 53 s
-    "test_replay.py",  # 41 s
-    "test_bench_model.py",  # 39 s
-    "test_onnx.py",  # 38 s
-    "test_modelfile_hostile.py",  # 36 s
-    "test_export.py",  # 35 s
-    "test_capture.py",  # 28 s (more with ../shared: the llff sample)
-    "test_hebbian.py",  # 23 s
-    "test_cli_errors.py",  # 22 s
-    "test_sitemap.py",  # 20 s
-    "test_camera_contract.py",  # 20 s
-    "test_quantize.py",  # 19 s
-    "test_bench_soak.py",  # 19 s
-    "test_live_rate.py",  # 18 s
-    "test_export_frozen.py",  # 17 s
+    "test_map_scale.py",  # 52 s
+    "test_onnx.py",  # 50 s
+    "test_bench_model.py",  # 44 s
+    "test_export.py",  # 41 s
+    "test_replay.py",  # 38 s
+    "test_modelfile_hostile.py",  # 24 s
+    "test_sitemap.py",  # 22 s
+    "test_live_rate.py",  # 22 s
+    "test_storage_stability.py",  # 19 s
+    "test_node_refine.py",  # 18 s
+    "test_bench_soak.py",  # 18 s
+    "test_camera_contract.py",  # 18 s
+    "test_cli_errors.py",  # 17 s
     "test_raw_transport.py",  # 16 s
-    "test_storage_stability.py",  # 16 s
-    "test_bag_eval.py",  # 15 s
-    "test_node_refine.py",  # 15 s
-    "test_train.py",  # 13 s
-    "test_synth.py",  # 10 s
-    "test_precision.py",  # 8 s
-    "test_architecture.py",  # 8 s
-    "test_ddp.py",  # 7 s
+    "test_export_frozen.py",  # 14 s
+    "test_ddp.py",  # 13 s
+    "test_architecture.py",  # 12 s
+    "test_quantize.py",  # 12 s
+    "test_synth.py",  # 12 s
+    "test_bag_eval.py",  # 10 s
+    "test_train.py",  # 10 s
+    "test_precision.py",  # 9 s
+    "test_hebbian.py",  # 8 s
+    "test_colcon.py",  # 8 s
     "test_onednn.py",  # 7 s
-    "test_inference.py",  # 6 s
-    "test_colcon.py",  # 5 s
-    "test_bench_bag.py",  # 4 s
+    "test_bench_bag.py",  # 5 s
 )
 
 
