@@ -38,7 +38,7 @@ setup(
     entry_points={
         "console_scripts": [
             "neuroloc = neuroloc_ros.cli:main",
-            "neuroloc_node = neuroloc_ros.node.neuroloc_node:main",
+            "neuroloc_node = neuroloc_ros.node.entry:main",
         ],
     },
 )

@@ -402,7 +402,7 @@ def test_a_rate_whose_period_no_timer_can_wait_is_refused_in_one_line(node):
 # The node with a worker whose first rate-limit pause fails as a 1e-12 Hz rate made it fail.
 FAULTY_WORKER = """
 import sys
-from neuroloc_ros.node import neuroloc_node, slot
+from neuroloc_ros.node import entry, slot
 original, calls = slot.FrameSlot.pause_until, []
 def pause_until(self, deadline):
     calls.append(1)
@@ -410,7 +410,7 @@ def pause_until(self, deadline):
         raise OverflowError("timestamp out of range for platform time_t")
     return original(self, deadline)
 slot.FrameSlot.pause_until = pause_until
-sys.exit(neuroloc_node.main(sys.argv))
+sys.exit(entry.main(sys.argv))
 """
 
 

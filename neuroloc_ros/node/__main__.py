@@ -2,6 +2,6 @@
 
 import sys
 
-from neuroloc_ros.node.neuroloc_node import main
+from neuroloc_ros.node.entry import main
 
 sys.exit(main())

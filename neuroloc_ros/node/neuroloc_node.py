@@ -40,7 +40,6 @@ from neuroloc_ros.modelfile.localizer import Prediction
 from neuroloc_ros.node import heap, messages
 from neuroloc_ros.node.camera import CameraContract, CameraVerdict
 from neuroloc_ros.node.gating import Gate
-from neuroloc_ros.node.launch_args import check_params_files
 from neuroloc_ros.node.params import (
     MODEL_PARAMETERS,
     REFINE_PARAMETERS,
@@ -55,7 +54,7 @@ from neuroloc_ros.node.serving import ServingModel, load_model
 from neuroloc_ros.node.slot import FrameSlot
 from neuroloc_ros.node.stats import NodeStats
 
-__all__ = ["NeuroLocNode", "main"]
+__all__ = ["NeuroLocNode", "serve"]
 
 NODE_NAME = "neuroloc"
 WARN_THROTTLE_S = 5.0
@@ -536,15 +535,13 @@ def describe(result: Relocalization | str) -> str:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of `neuroloc_node`: exit 0 on shutdown, 1 when start-up fails (one error line)."""
-    args = argv if argv is not None else sys.argv
+def serve(args: list[str]) -> int:
+    """Run the node on these command-line arguments: exit 0 on shutdown, 1 if start-up fails.
+
+    Their parameter files are checked before (neuroloc_ros.node.entry); a failure is one error line.
+    """
     try:
-        check_params_files(args)
         rclpy.init(args=args)
-    except NeuroLocError as exc:
-        print(f"neuroloc_node: error: {exc}", file=sys.stderr)
-        return 1
     except _rclpy.RCLError as exc:
         print(f"neuroloc_node: error: the ROS arguments are not valid ({first_line(exc)})", file=sys.stderr)
         return 1
