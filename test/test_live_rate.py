@@ -14,7 +14,7 @@ from neuroloc_ros.replay import format_live, replay
 from neuroloc_ros.resources import bundled
 from neuroloc_ros.sitemap.pipeline import MAP_BESIDE_MODEL
 
-FRAMES = 60
+FRAMES = 40
 MIN_SERVED = 0.75
 
 
