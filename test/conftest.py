@@ -109,7 +109,7 @@ def sample_data() -> Path:
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 # A pytest-xdist worker beside others, and every process its tests start, run torch on one thread
 # unless the caller set a count: two workers' processes of two threads each on two cores compete for
-# them (the whole suite: 13 min 10 s of CPU against 15 min 13 s). A set OMP_NUM_THREADS turns the
+# them (the whole suite: 12 min 43 s of CPU against 15 min 47 s). A set OMP_NUM_THREADS turns the
 # Localizer's thread probe off; the tests of the probe unset it (`probing_threads`).
 if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
     os.environ.setdefault("OMP_NUM_THREADS", "1")

@@ -91,8 +91,9 @@ def test_memory_stays_finite_and_bounded_over_10000_adversarial_writes_for_every
         module = torch.jit.script(OneByOne(storage))  # scripted, as a model file runs it online
         with torch.inference_mode():
             for _ in range(10_000 // 500):
-                rows = module(ADVERSARIAL[kind](g, 500)).norm(dim=1)
-                assert torch.isfinite(module.storage.memory).all(), (kind, eta_max, raw)
+                memory = module(ADVERSARIAL[kind](g, 500))
+                rows = memory.norm(dim=1)
+                assert torch.isfinite(memory).all(), (kind, eta_max, raw)
                 assert rows.max().item() <= 1.0 + 1e-4, (kind, eta_max, raw, rows.max().item())
 
 
